@@ -1,0 +1,105 @@
+"""Vehicle description (DESIGN §2): mass, inertia, rotor geometry, motors, drag."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .schema import ConfigError, build, load_toml, param
+
+
+@dataclass(frozen=True, kw_only=True)
+class RotorConfig:
+    """One rotor, in PX4 quad-X order in the file (rotor 1 first)."""
+
+    x_m: float = param(unit="m", lo=-5.0, hi=5.0, doc="rotor position, FRD x (forward)")
+    y_m: float = param(unit="m", lo=-5.0, hi=5.0, doc="rotor position, FRD y (right)")
+    spin: int = param(lo=-1, hi=1, doc="+1 CCW seen from above, -1 CW")
+
+    def validate(self, file=None, prefix=""):
+        if self.spin not in (-1, 1):
+            raise ConfigError(file, f"{prefix}.spin", f"must be +1 (CCW) or -1 (CW), got {self.spin}")
+
+
+@dataclass(frozen=True, kw_only=True)
+class VehicleConfig:
+    """A multirotor; every number should state its source in the TOML file."""
+
+    name: str = param(doc="vehicle name")
+    mass_kg: float = param(unit="kg", lo=0.05, hi=100.0, doc="take-off mass")
+    inertia_kg_m2: tuple[float, ...] = param(
+        unit="kg m^2", lo=1e-6, hi=100.0, shape=3, doc="principal inertia Ixx, Iyy, Izz (FRD)"
+    )
+    inertia_products_kg_m2: tuple[float, ...] = param(
+        (0.0, 0.0, 0.0), unit="kg m^2", lo=-100.0, hi=100.0, shape=3, doc="products Ixy, Ixz, Iyz"
+    )
+    rotors: tuple[RotorConfig, ...] = param(doc="rotor geometry, PX4 numbering")
+    kappa_m: float = param(unit="m", lo=0.0, hi=1.0, doc="yaw moment per unit thrust (Q_max/T_max)")
+    thrust_max_n: float = param(unit="N", lo=0.01, hi=500.0, doc="maximum thrust of one rotor")
+    thrust_curve_factor: float = param(
+        0.0, lo=0.0, hi=1.0, doc="THR_MDL_FAC-style: T = T_max (f c^2 + (1-f) c)"
+    )
+    motor_tau_s: float = param(unit="s", lo=0.0, hi=1.0, doc="first-order motor time constant")
+    drag_lin_n_s_m: tuple[float, ...] = param(
+        unit="N s/m", lo=0.0, hi=100.0, shape=3, doc="linear body drag D_fv, diagonal (FRD)"
+    )
+    drag_rot_n_m_s_rad: tuple[float, ...] = param(
+        unit="N m s/rad", lo=0.0, hi=10.0, shape=3, doc="rotational damping D_tw, diagonal"
+    )
+    source: str = param("", doc="where the numbers come from")
+
+    def validate(self, file=None, prefix=""):
+        if len(self.rotors) != 4:
+            raise ConfigError(file, f"{prefix}.rotors" if prefix else "rotors",
+                              f"exactly 4 rotors (quad) are supported, got {len(self.rotors)}")
+        J = self.inertia
+        if np.any(np.linalg.eigvalsh(J) <= 0.0):
+            raise ConfigError(file, "inertia_products_kg_m2", "inertia matrix is not positive definite")
+        hover = self.mass_kg * 9.80665 / (len(self.rotors) * self.thrust_max_n)
+        if hover >= 0.9:
+            raise ConfigError(file, "thrust_max_n",
+                              f"hover needs {hover:.0%} of total thrust; must be < 90 %")
+
+    # --- derived arrays (float64, C order); cheap, computed on demand -------------
+    @property
+    def inertia(self) -> np.ndarray:
+        ixx, iyy, izz = self.inertia_kg_m2
+        ixy, ixz, iyz = self.inertia_products_kg_m2
+        return np.array([[ixx, -ixy, -ixz], [-ixy, iyy, -iyz], [-ixz, -iyz, izz]], dtype=float)
+
+    @property
+    def drag_lin(self) -> np.ndarray:
+        return np.diag(np.asarray(self.drag_lin_n_s_m, dtype=float))
+
+    @property
+    def drag_rot(self) -> np.ndarray:
+        return np.diag(np.asarray(self.drag_rot_n_m_s_rad, dtype=float))
+
+    @property
+    def rotor_xy_m(self) -> np.ndarray:
+        return np.array([[r.x_m, r.y_m] for r in self.rotors], dtype=float)
+
+    @property
+    def spins(self) -> np.ndarray:
+        return np.array([r.spin for r in self.rotors], dtype=float)
+
+    @property
+    def n_rotors(self) -> int:
+        return len(self.rotors)
+
+    def with_changes(self, **kw) -> "VehicleConfig":
+        """A copy with some fields replaced (e.g. a payload changes the mass)."""
+        from dataclasses import replace
+
+        return replace(self, **kw)
+
+
+def vehicle_from_dict(data: dict, file=None) -> VehicleConfig:
+    return build(VehicleConfig, data, file=file)
+
+
+def load_vehicle(path: str | Path) -> VehicleConfig:
+    """Load and validate a vehicle TOML file (top-level keys are the fields)."""
+    return vehicle_from_dict(load_toml(path), file=path)
