@@ -1,0 +1,267 @@
+"""The controller as a library object: baseline, unified or hierarchical P-MRAC.
+
+One :class:`Controller` is what the in-process simulator, the MAVLink
+companion runtime and any other simulator call.  It is built purely from a
+vehicle and a controller configuration (no I/O), holds its state in two
+float64 vectors, and advances with two calls that mirror PX4's loops::
+
+    ctrl = Controller(vehicle, config, architecture="hierarchical")
+    ctrl.set_reference(p_d, v_d, a_d, yaw_d)
+    ctrl.update_outer(t_s, pos_ned, vel_ned, q_wxyz)         # position sample
+    thrust_n, command = ctrl.update_inner(t_s, q_wxyz, omega_frd)  # attitude sample
+
+or both at once with :meth:`step`.  The math lives in :mod:`pmrac_mav.core`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .config.controller import ARCHITECTURES, PARAMETRISATIONS, ControllerConfig
+from .config.vehicle import VehicleConfig
+from .core import layout as L
+from .core.step import inner_step, outer_step
+from .model import effectiveness as eff
+
+
+class ControllerError(ValueError):
+    """A controller cannot be built for this vehicle/configuration."""
+
+
+def build_parameters(vehicle: VehicleConfig, config: ControllerConfig, architecture: str) -> np.ndarray:
+    """Pack the parameter vector ``P`` (see :mod:`pmrac_mav.core.layout`)."""
+    if architecture not in ARCHITECTURES:
+        raise ControllerError(f"architecture must be one of {', '.join(ARCHITECTURES)}, got {architecture!r}")
+    if vehicle.n_rotors != 4:
+        raise ControllerError("only quadrotors (4 rotors) are supported")
+    P = np.zeros(L.P_SIZE)
+    pos, att, ad = config.position, config.attitude, config.adaptive
+    J = vehicle.inertia
+    W_M = eff.moment_map(vehicle)
+    basis = eff.moment_basis(W_M)
+    if architecture == "hierarchical" and not basis.symmetric:
+        raise ControllerError(
+            "hierarchical allocation needs a rotor geometry whose moment map has a ±1/2 basis "
+            "(rectangular quad-X); this vehicle has none"
+        )
+    if ad.parametrisation == "symmetric" and architecture == "hierarchical" and basis.B_Lambda is None:
+        raise ControllerError("the symmetric parametrisation needs a symmetric quad-X")
+
+    def put(i, values):
+        a = np.asarray(values, dtype=float).ravel()
+        P[i:i + a.size] = a
+
+    put(L.P_MASS, vehicle.mass_kg)
+    put(L.P_J, J)
+    put(L.P_JINV, np.linalg.inv(J))
+    put(L.P_DFV, vehicle.drag_lin_n_s_m)
+    put(L.P_DTW, vehicle.drag_rot_n_m_s_rad)
+    put(L.P_KP, pos.kp)
+    put(L.P_KV, pos.kv)
+    put(L.P_KIV, pos.kiv)
+    put(L.P_XIV_MAX, pos.integrator_limit)
+    put(L.P_VMAX_XY, pos.vel_max_xy_m_s)
+    put(L.P_VMAX_Z, pos.vel_max_z_m_s)
+    put(L.P_TILT_MAX, math.radians(pos.tilt_max_deg))
+    total = vehicle.n_rotors * vehicle.thrust_max_n
+    put(L.P_FMAX, pos.thrust_max_frac * total)
+    put(L.P_FMIN, pos.thrust_min_frac * total)
+    put(L.P_KATT, att.k_att)
+    put(L.P_WC_MAX, att.rate_max_rad_s)
+    put(L.P_KW, att.kw)
+    put(L.P_KIW, att.kiw)
+    put(L.P_XIW_MAX, att.integrator_limit)
+    put(L.P_WFF_TAU, att.rate_ff_tau_s)
+    put(L.P_WM, W_M)
+    put(L.P_B4INV, eff.allocation_matrix(vehicle))
+    put(L.P_TMAX, vehicle.thrust_max_n)
+    put(L.P_THR_FAC, vehicle.thrust_curve_factor)
+    put(L.P_TAU_M, vehicle.motor_tau_s if ad.motor_lag_model else 0.0)
+    put(L.P_VM, basis.V_M)
+    put(L.P_UMR, basis.U_Mr)
+    put(L.P_DM, basis.D_M)
+    if basis.B_Lambda is not None:
+        put(L.P_BL, basis.B_Lambda)
+        put(L.P_BLINV, np.linalg.inv(basis.B_Lambda))
+    put(L.P_F2D, eff.full_to_diagonal(basis.V_M))
+    lo, hi = eff.entry_bounds(basis.V_M, ad.lambda_min, ad.lambda_max)
+    put(L.P_MM_LO, lo)
+    put(L.P_MM_HI, hi)
+    put(L.P_R, np.ones(4))
+    a, p = ad.attitude, ad.position
+    put(L.P_KPRED_ATT, a.k_pred)
+    put(L.P_KPRED_POS, p.k_pred)
+    put(L.P_G_AP_ATT, a.gamma_theta_ap)
+    put(L.P_G_D_ATT, a.gamma_theta_d)
+    put(L.P_G_L_ATT, a.gamma_lambda)
+    put(L.P_G_AP_POS, p.gamma_theta_ap)
+    put(L.P_G_D_POS, p.gamma_theta_d)
+    put(L.P_G_L_POS, p.gamma_lambda)
+    put(L.P_AP_MAX_ATT, a.theta_ap_max)
+    put(L.P_D_MAX_ATT, a.theta_d_max)
+    put(L.P_AP_MAX_POS, p.theta_ap_max)
+    put(L.P_D_MAX_POS, p.theta_d_max)
+    put(L.P_DZ_ATT, a.dead_zone)
+    put(L.P_DZ_POS, p.dead_zone)
+    put(L.P_PROJ_EPS, ad.projection_eps)
+    put(L.P_LMIN, ad.lambda_min)
+    put(L.P_LMAX, ad.lambda_max)
+    put(L.P_INV_THR, ad.inverse_threshold)
+    put(L.P_SIGMA, ad.sigma_mod)
+    put(L.P_EMOD, ad.e_mod)
+    put(L.P_DT_MIN, config.dt_min_s)
+    put(L.P_DT_MAX, config.dt_max_s)
+    put(L.P_ARCH, ARCHITECTURES.index(architecture))
+    put(L.P_PARAM, PARAMETRISATIONS.index(ad.parametrisation))
+    return P
+
+
+def initial_state(P: np.ndarray) -> np.ndarray:
+    """State vector ``S`` of a fresh controller: nominal estimates (Λ̂ = I), no history."""
+    S = np.zeros(L.S_SIZE)
+    S[L.S_T_OUTER] = -1.0
+    S[L.S_T_INNER] = -1.0
+    S[L.S_ARMED] = 1.0
+    S[L.S_QD] = 1.0
+    S[L.S_LAM_ATT:L.S_LAM_ATT + 4] = 1.0
+    S[L.S_LAM_POS:L.S_LAM_POS + 4] = 1.0
+    S[L.S_LAM_HAT:L.S_LAM_HAT + 4] = 1.0
+    V_M = P[L.P_VM:L.P_VM + 16].reshape(4, 4)
+    S[L.S_LMM_FULL:L.S_LMM_FULL + 12] = eff.lambda_mm(V_M, np.ones(4)).ravel()
+    S[L.S_LMM_SYM:L.S_LMM_SYM + 4] = P[L.P_BL:L.P_BL + 16].reshape(4, 4) @ np.ones(4)
+    S[L.S_LTT:L.S_LTT + 4] = 0.5 * V_M.T @ np.ones(4)
+    S[L.S_DINV:L.S_DINV + 4] = 1.0
+    # N for hover-level flight until the first inner samples arrive
+    return S
+
+
+@dataclass(frozen=True)
+class Estimates:
+    """Snapshot of the adaptive estimates (all plain arrays; units in names)."""
+
+    lambda_hat: np.ndarray          # diag(Λ̂) per rotor (1..4)
+    lambda_att: np.ndarray          # attitude-channel λ̂ (rotor space)
+    lambda_pos: np.ndarray          # thrust-channel λ̂ (rotor space)
+    theta_d_pos_n: np.ndarray       # θ̂_d of the position subsystem, N (NED)
+    theta_d_att_n_m: np.ndarray     # θ̂_d of the attitude subsystem, N m (FRD)
+    theta_ap_pos: np.ndarray
+    theta_ap_att: np.ndarray
+    e_pos_m_s: np.ndarray           # position predictor error (v - v̂)
+    e_att_rad_s: np.ndarray         # attitude predictor error (w - ŵ)
+    allocation_fallbacks: int
+    rejected_inputs: int
+
+    def as_dict(self) -> dict:
+        return {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in self.__dict__.items()}
+
+
+class Controller:
+    """Baseline or P-MRAC-augmented quadrotor controller (see module docstring).
+
+    Parameters
+    ----------
+    vehicle : VehicleConfig
+    config : ControllerConfig, optional (defaults: the tuned baseline)
+    architecture : ``"baseline"``, ``"unified"`` or ``"hierarchical"``
+    """
+
+    def __init__(self, vehicle: VehicleConfig, config: ControllerConfig | None = None,
+                 architecture: str = "hierarchical"):
+        self.vehicle = vehicle
+        self.config = config if config is not None else ControllerConfig()
+        self.architecture = architecture
+        self.P = build_parameters(vehicle, self.config, architecture)
+        self.S = initial_state(self.P)
+        self._mix = np.zeros((4, 4))
+        self._ref = np.zeros(10)
+        self._pos = np.zeros(3)
+        self._vel = np.zeros(3)
+        self._q = np.zeros(4)
+        self._w = np.zeros(3)
+
+    # ------------------------------------------------------------------ state
+    def reset(self) -> None:
+        """Back to the state of a fresh controller (estimates nominal, integrators zero)."""
+        armed = self.S[L.S_ARMED]
+        self.S[:] = initial_state(self.P)
+        self.S[L.S_ARMED] = armed
+
+    def set_armed(self, armed: bool) -> None:
+        self.S[L.S_ARMED] = 1.0 if armed else 0.0
+
+    def set_landed(self, landed: bool) -> None:
+        """On the ground: integrators held, adaptation frozen (DESIGN §5.4)."""
+        self.S[L.S_LANDED] = 1.0 if landed else 0.0
+
+    def freeze_adaptation(self, frozen: bool = True) -> None:
+        """Hold every estimate (e.g. on stale telemetry); the predictors track the measurement."""
+        self.S[L.S_FROZEN] = 1.0 if frozen else 0.0
+
+    @property
+    def adaptive(self) -> bool:
+        return self.architecture != "baseline"
+
+    # -------------------------------------------------------------- the loops
+    def set_reference(self, pos_ned, vel_ned=(0.0, 0.0, 0.0), acc_ned=(0.0, 0.0, 0.0), yaw_rad=0.0) -> None:
+        r = self._ref
+        r[0:3] = pos_ned
+        r[3:6] = vel_ned
+        r[6:9] = acc_ned
+        r[9] = yaw_rad
+
+    def update_outer(self, t_s: float, pos_ned, vel_ned, q_wxyz) -> bool:
+        """Position sample: position loop and position predictor. False if rejected."""
+        self._pos[:] = pos_ned
+        self._vel[:] = vel_ned
+        self._q[:] = q_wxyz
+        return outer_step(self.S, self.P, float(t_s), self._pos, self._vel, self._q, self._ref) == 0
+
+    def update_inner(self, t_s: float, q_wxyz, omega_frd) -> tuple[np.ndarray, np.ndarray]:
+        """Attitude sample: returns (rotor thrusts N, normalised motor commands), copies."""
+        self._q[:] = q_wxyz
+        self._w[:] = omega_frd
+        inner_step(self.S, self.P, float(t_s), self._q, self._w, self._mix)
+        return self.thrust_n, self.command
+
+    def step(self, t_s, pos_ned, vel_ned, q_wxyz, omega_frd, reference=None):
+        """Both loops on one measurement; ``reference`` = (p, v, a, yaw) or None (keep)."""
+        if reference is not None:
+            self.set_reference(*reference)
+        self.update_outer(t_s, pos_ned, vel_ned, q_wxyz)
+        return self.update_inner(t_s, q_wxyz, omega_frd)
+
+    # ---------------------------------------------------------------- outputs
+    @property
+    def thrust_n(self) -> np.ndarray:
+        return self.S[L.S_U:L.S_U + 4].copy()
+
+    @property
+    def command(self) -> np.ndarray:
+        return self.S[L.S_CMD:L.S_CMD + 4].copy()
+
+    @property
+    def saturated(self) -> bool:
+        return bool(self.S[L.S_SATURATED] > 0.5)
+
+    def estimates(self) -> Estimates:
+        S = self.S
+
+        def g(i, n):
+            return S[i:i + n].copy()
+
+        return Estimates(
+            lambda_hat=g(L.S_LAM_HAT, 4),
+            lambda_att=g(L.S_LAM_ATT, 4),
+            lambda_pos=g(L.S_LAM_POS, 4),
+            theta_d_pos_n=g(L.S_TH_D_POS, 3),
+            theta_d_att_n_m=g(L.S_TH_D_ATT, 3),
+            theta_ap_pos=g(L.S_TH_AP_POS, 3),
+            theta_ap_att=g(L.S_TH_AP_ATT, 3),
+            e_pos_m_s=g(L.S_E_POS, 3),
+            e_att_rad_s=g(L.S_E_ATT, 3),
+            allocation_fallbacks=int(S[L.S_FALLBACKS]),
+            rejected_inputs=int(S[L.S_REJECTED]),
+        )

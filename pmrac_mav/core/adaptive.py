@@ -1,0 +1,366 @@
+"""Predictor-based MRAC kernels (DESIGN §5, thesis (2)–(11), 3.4–3.6).
+
+Discretisation (DESIGN §5.5).  With ``L = A + K_pred`` the predictor
+``x̂' = A x̂ + B(ν̂_act + φθ̂) + k(x) + L(x - x̂)`` is
+``x̂' = -K_pred x̂ + K_pred x + F`` with the forcing
+``F = A x + B(ν̂_act + φθ̂) + k(x)`` built from *measured* quantities.  Over
+one sample interval the measured state and the forcing are held, and the
+``-K_pred`` part is integrated exactly:
+
+    x̂⁺ = e^{-K dt} x̂ + (1 - e^{-K dt}) (x + F / K)
+
+which is stable for any ``K_pred·dt``.  The interval's forcing uses the
+thrusts actually applied over it (the motor-lag model of the thrusts that
+were sent, averaged over the interval), the estimates valid during it and the
+state at its start; the update laws use the error at its end, forward Euler.
+
+Every θ̂ is updated through the Lavretsky–Wise projection; every
+effectiveness estimate is saturated to ``[λ_min, λ_max]`` in rotor space.
+"""
+
+from __future__ import annotations
+
+import math
+
+from ..jit import kernel
+from .layout import (
+    P_AP_MAX_ATT, P_AP_MAX_POS, P_BL, P_BLINV, P_D_MAX_ATT, P_D_MAX_POS, P_DFV, P_DM, P_DTW,
+    P_DZ_ATT, P_DZ_POS, P_EMOD, P_F2D, P_G_AP_ATT, P_G_AP_POS, P_G_D_ATT, P_G_D_POS,
+    P_G_L_ATT, P_G_L_POS, P_J, P_JINV, P_KPRED_ATT, P_KPRED_POS, P_LMAX, P_LMIN, P_MASS,
+    P_MM_HI, P_MM_LO, P_PROJ_EPS, P_SIGMA, P_UMR, P_VM, P_WM,
+    PARAM_DIAGONAL, PARAM_FULL, PARAM_SYMMETRIC,
+    S_E_ATT, S_E_POS, S_LAM_ATT, S_LAM_POS, S_LMM_FULL, S_LMM_SYM, S_LTT, S_N_PREV,
+    S_TH_AP_ATT, S_TH_AP_POS, S_TH_D_ATT, S_TH_D_POS, S_V_HAT, S_V_PREV, S_W_HAT, S_W_PREV,
+)
+
+G = 9.80665
+
+
+@kernel
+def projection(t0, t1, t2, y0, y1, y2, theta_max, eps):
+    """Lavretsky–Wise projection ``Proj(θ, y)`` (Robust and Adaptive Control, §11.4).
+
+    ``f(θ) = ((1+ε)|θ|² - θ_max²)/(ε θ_max²)``, ``∇f = 2(1+ε)θ/(ε θ_max²)``;
+    if ``f > 0`` and ``yᵀ∇f > 0`` return ``y - ∇f ∇fᵀ y f / |∇f|²``, else ``y``.
+    Properties (tested): ``(θ - θ*)ᵀ (Proj(θ, y) - y) ≤ 0`` for ``|θ*| ≤ θ_max/√(1+ε)``,
+    and ``θ' = Proj(θ, y)`` keeps ``|θ| ≤ θ_max``.
+    """
+    tm2 = theta_max * theta_max
+    n2 = t0 * t0 + t1 * t1 + t2 * t2
+    f = ((1.0 + eps) * n2 - tm2) / (eps * tm2)
+    if f <= 0.0:
+        return y0, y1, y2
+    c = 2.0 * (1.0 + eps) / (eps * tm2)
+    g0 = c * t0
+    g1 = c * t1
+    g2 = c * t2
+    gy = g0 * y0 + g1 * y1 + g2 * y2
+    if gy <= 0.0:
+        return y0, y1, y2
+    gg = g0 * g0 + g1 * g1 + g2 * g2
+    k = gy * f / gg
+    return y0 - k * g0, y1 - k * g1, y2 - k * g2
+
+
+@kernel
+def update_theta(S, i0, y0, y1, y2, gamma, theta_max, P, e_norm, dt):
+    """``θ̂ += dt Γ Proj(θ̂, y - σθ̂ - σ_e|e|θ̂)`` for the 3-vector at ``S[i0:i0+3]``.
+
+    The optional σ- and e-modification leakages (off by default) are applied
+    before projection.  Forward Euler can step a hair past the projection
+    boundary, so the result is finally clamped radially to ``θ_max``.
+    """
+    if gamma <= 0.0:
+        return
+    t0 = S[i0]
+    t1 = S[i0 + 1]
+    t2 = S[i0 + 2]
+    leak = P[P_SIGMA] + P[P_EMOD] * e_norm
+    if leak > 0.0:
+        y0 -= leak * t0
+        y1 -= leak * t1
+        y2 -= leak * t2
+    p0, p1, p2 = projection(t0, t1, t2, y0, y1, y2, theta_max, P[P_PROJ_EPS])
+    t0 += dt * gamma * p0
+    t1 += dt * gamma * p1
+    t2 += dt * gamma * p2
+    n = math.sqrt(t0 * t0 + t1 * t1 + t2 * t2)
+    if n > theta_max:
+        t0 *= theta_max / n
+        t1 *= theta_max / n
+        t2 *= theta_max / n
+    S[i0] = t0
+    S[i0 + 1] = t1
+    S[i0 + 2] = t2
+
+
+@kernel
+def predictor_propagate(S, i_hat, i_meas_prev, k0, k1, k2, F0, F1, F2, dt):
+    """Exact discretisation of ``x̂' = -K x̂ + K x + F`` over ``dt`` with x and F held."""
+    ks = (k0, k1, k2)
+    Fs = (F0, F1, F2)
+    for i in range(3):
+        k = ks[i]
+        x = S[i_meas_prev + i]
+        if k > 1e-9:
+            a = math.exp(-k * dt)
+            S[i_hat + i] = a * S[i_hat + i] + (1.0 - a) * (x + Fs[i] / k)
+        else:
+            S[i_hat + i] += dt * Fs[i]
+
+
+@kernel
+def clip_lambda(lam, P):
+    lo = P[P_LMIN]
+    hi = P[P_LMAX]
+    for i in range(4):
+        if lam[i] < lo:
+            lam[i] = lo
+        elif lam[i] > hi:
+            lam[i] = hi
+
+
+# --------------------------------------------------------------- attitude (3.5)
+@kernel
+def torque_hat(S, P, param, s):
+    """Estimated applied torque ``W_M Λ̂ s`` for the attitude parametrisation in use."""
+    if param == PARAM_FULL:
+        # U_Mr diag(D_M) Λ̂_MM V_Mᵀ s
+        c0 = 0.0
+        c1 = 0.0
+        c2 = 0.0
+        c3 = 0.0
+        for i in range(4):
+            c0 += P[P_VM + 4 * i] * s[i]
+            c1 += P[P_VM + 4 * i + 1] * s[i]
+            c2 += P[P_VM + 4 * i + 2] * s[i]
+            c3 += P[P_VM + 4 * i + 3] * s[i]
+        r0 = P[P_DM] * (S[S_LMM_FULL] * c0 + S[S_LMM_FULL + 1] * c1 + S[S_LMM_FULL + 2] * c2 + S[S_LMM_FULL + 3] * c3)
+        r1 = P[P_DM + 1] * (S[S_LMM_FULL + 4] * c0 + S[S_LMM_FULL + 5] * c1 + S[S_LMM_FULL + 6] * c2 + S[S_LMM_FULL + 7] * c3)
+        r2 = P[P_DM + 2] * (S[S_LMM_FULL + 8] * c0 + S[S_LMM_FULL + 9] * c1 + S[S_LMM_FULL + 10] * c2 + S[S_LMM_FULL + 11] * c3)
+        return (
+            P[P_UMR] * r0 + P[P_UMR + 1] * r1 + P[P_UMR + 2] * r2,
+            P[P_UMR + 3] * r0 + P[P_UMR + 4] * r1 + P[P_UMR + 5] * r2,
+            P[P_UMR + 6] * r0 + P[P_UMR + 7] * r1 + P[P_UMR + 8] * r2,
+        )
+    t0 = 0.0
+    t1 = 0.0
+    t2 = 0.0
+    for i in range(4):
+        a = S[S_LAM_ATT + i] * s[i]
+        t0 += P[P_WM + i] * a
+        t1 += P[P_WM + 4 + i] * a
+        t2 += P[P_WM + 8 + i] * a
+    return t0, t1, t2
+
+
+@kernel
+def attitude_predictor(S, P, param, wx, wy, wz, s_avg, dt, adapt):
+    """Attitude predictor and laws (DESIGN §5.1; thesis 3.5, (11), (24)).
+
+    ``x = w``, ``A = -J⁻¹ D_tw``, ``B = J⁻¹``, ``k(w) = -J⁻¹ w^× J w`` with the
+    measured ``w`` (the thesis writes ŵ there, which leaves an uncancelled
+    term in (7)); ``φ θ = diag(w) θ_Ap + θ_d``.  Laws with ``Bᵀ e = J⁻¹ e``:
+
+    - ``θ̂_Ap' = Γ Proj(diag(w) J⁻¹ e)``, ``θ̂_d' = Γ Proj(J⁻¹ e)``;
+    - ``diagonal`` (11): ``λ̂' = Γ_λ diag(s) W_Mᵀ J⁻¹ e``;
+    - ``symmetric`` (24): ``λ̂_MM' = Γ_Λ B_Λ⁻ᵀ diag(s) W_Mᵀ J⁻¹ e``, ``λ̂ = B_Λ⁻¹ λ̂_MM``;
+    - ``full`` (law after (20)): ``Λ̂_MM' = Γ_Λ D_M U_Mrᵀ J⁻¹ e sᵀ V_M``
+      (the thesis writes ``D_Mᵀ``; ``D_M`` is diagonal so they agree).
+
+    ``s_avg`` is the applied rotor thrust over the interval.  Writes the
+    error to ``S[S_E_ATT]``.  With ``adapt`` false the predictor is reset to
+    the measurement and nothing is learned (on the ground, disarmed, frozen).
+    """
+    if not adapt:
+        S[S_W_HAT] = wx
+        S[S_W_HAT + 1] = wy
+        S[S_W_HAT + 2] = wz
+        S[S_E_ATT] = 0.0
+        S[S_E_ATT + 1] = 0.0
+        S[S_E_ATT + 2] = 0.0
+        return
+    # forcing over the interval, from the state at its start (S_W_PREV)
+    px = S[S_W_PREV]
+    py = S[S_W_PREV + 1]
+    pz = S[S_W_PREV + 2]
+    th0, th1, th2 = torque_hat(S, P, param, s_avg)
+    jw0 = P[P_J] * px + P[P_J + 1] * py + P[P_J + 2] * pz
+    jw1 = P[P_J + 3] * px + P[P_J + 4] * py + P[P_J + 5] * pz
+    jw2 = P[P_J + 6] * px + P[P_J + 7] * py + P[P_J + 8] * pz
+    # total torque: τ̂ + diag(w)θ_Ap + θ_d - D_tw w - w × J w
+    m0 = th0 + px * S[S_TH_AP_ATT] + S[S_TH_D_ATT] - P[P_DTW] * px - (py * jw2 - pz * jw1)
+    m1 = th1 + py * S[S_TH_AP_ATT + 1] + S[S_TH_D_ATT + 1] - P[P_DTW + 1] * py - (pz * jw0 - px * jw2)
+    m2 = th2 + pz * S[S_TH_AP_ATT + 2] + S[S_TH_D_ATT + 2] - P[P_DTW + 2] * pz - (px * jw1 - py * jw0)
+    F0 = P[P_JINV] * m0 + P[P_JINV + 1] * m1 + P[P_JINV + 2] * m2
+    F1 = P[P_JINV + 3] * m0 + P[P_JINV + 4] * m1 + P[P_JINV + 5] * m2
+    F2 = P[P_JINV + 6] * m0 + P[P_JINV + 7] * m1 + P[P_JINV + 8] * m2
+    predictor_propagate(S, S_W_HAT, S_W_PREV, P[P_KPRED_ATT], P[P_KPRED_ATT + 1], P[P_KPRED_ATT + 2],
+                        F0, F1, F2, dt)
+    e0 = wx - S[S_W_HAT]
+    e1 = wy - S[S_W_HAT + 1]
+    e2 = wz - S[S_W_HAT + 2]
+    S[S_E_ATT] = e0
+    S[S_E_ATT + 1] = e1
+    S[S_E_ATT + 2] = e2
+    en = math.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
+    if en <= P[P_DZ_ATT]:
+        return
+    # Bᵀ e = J⁻¹ e (J symmetric)
+    b0 = P[P_JINV] * e0 + P[P_JINV + 1] * e1 + P[P_JINV + 2] * e2
+    b1 = P[P_JINV + 3] * e0 + P[P_JINV + 4] * e1 + P[P_JINV + 5] * e2
+    b2 = P[P_JINV + 6] * e0 + P[P_JINV + 7] * e1 + P[P_JINV + 8] * e2
+    update_theta(S, S_TH_AP_ATT, px * b0, py * b1, pz * b2, P[P_G_AP_ATT], P[P_AP_MAX_ATT], P, en, dt)
+    update_theta(S, S_TH_D_ATT, b0, b1, b2, P[P_G_D_ATT], P[P_D_MAX_ATT], P, en, dt)
+    gl = P[P_G_L_ATT]
+    if gl <= 0.0:
+        return
+    lam = S[S_LAM_ATT:S_LAM_ATT + 4]
+    if param == PARAM_FULL:
+        r0 = P[P_UMR] * b0 + P[P_UMR + 3] * b1 + P[P_UMR + 6] * b2
+        r1 = P[P_UMR + 1] * b0 + P[P_UMR + 4] * b1 + P[P_UMR + 7] * b2
+        r2 = P[P_UMR + 2] * b0 + P[P_UMR + 5] * b1 + P[P_UMR + 8] * b2
+        gj = (P[P_DM] * r0, P[P_DM + 1] * r1, P[P_DM + 2] * r2)
+        for k in range(4):
+            ck = 0.0
+            for i in range(4):
+                ck += P[P_VM + 4 * i + k] * s_avg[i]
+            for j in range(3):
+                idx = 4 * j + k
+                v = S[S_LMM_FULL + idx] + dt * gl * gj[j] * ck
+                if v < P[P_MM_LO + idx]:
+                    v = P[P_MM_LO + idx]
+                elif v > P[P_MM_HI + idx]:
+                    v = P[P_MM_HI + idx]
+                S[S_LMM_FULL + idx] = v
+        # closest diagonal λ (least squares) for the allocator
+        for i in range(4):
+            acc = 0.0
+            for idx in range(12):
+                acc += P[P_F2D + 12 * i + idx] * S[S_LMM_FULL + idx]
+            lam[i] = acc
+        clip_lambda(lam, P)
+        return
+    # g_i = s_i (W_Mᵀ J⁻¹ e)_i
+    g = (
+        s_avg[0] * (P[P_WM] * b0 + P[P_WM + 4] * b1 + P[P_WM + 8] * b2),
+        s_avg[1] * (P[P_WM + 1] * b0 + P[P_WM + 5] * b1 + P[P_WM + 9] * b2),
+        s_avg[2] * (P[P_WM + 2] * b0 + P[P_WM + 6] * b1 + P[P_WM + 10] * b2),
+        s_avg[3] * (P[P_WM + 3] * b0 + P[P_WM + 7] * b1 + P[P_WM + 11] * b2),
+    )
+    if param == PARAM_SYMMETRIC:
+        # λ̂_MM += dt Γ B_Λ⁻ᵀ g ; λ̂ = B_Λ⁻¹ λ̂_MM ; saturate in rotor space ; λ̂_MM = B_Λ λ̂
+        for k in range(4):
+            acc = 0.0
+            for i in range(4):
+                acc += P[P_BLINV + 4 * i + k] * g[i]  # (B_Λ⁻¹)ᵀ[k, i] = B_Λ⁻¹[i, k]
+            S[S_LMM_SYM + k] += dt * gl * acc
+        for i in range(4):
+            acc = 0.0
+            for k in range(4):
+                acc += P[P_BLINV + 4 * i + k] * S[S_LMM_SYM + k]
+            lam[i] = acc
+        clip_lambda(lam, P)
+        for k in range(4):
+            acc = 0.0
+            for i in range(4):
+                acc += P[P_BL + 4 * k + i] * lam[i]
+            S[S_LMM_SYM + k] = acc
+        return
+    for i in range(4):
+        lam[i] += dt * gl * g[i]
+    clip_lambda(lam, P)
+
+
+# ---------------------------------------------------------- position (3.6, NED)
+@kernel
+def position_predictor(S, P, unified, vx, vy, vz, dt, adapt):
+    """Position predictor and laws in NED (DESIGN §5.2; thesis 3.6 resolved in NED).
+
+    ``x = v``, ``A = -D_fv/m``, ``B = I/m``, ``k = g e3``, and the applied
+    force ``f_act = -(1ᵀ Λ s) R e3``, whose interval average is
+    ``N λ`` with ``N = avg((-R e3) sᵀ)`` (3×4, accumulated by the inner loop
+    in ``S[S_N_PREV]``).
+
+    - ``hierarchical``: ``1ᵀ Λ̂ s = D_T Λ̂_TT V_Tᵀ s`` with ``D_T = 2``,
+      ``V_T = V_M``; law ``Λ̂_TT' = Γ_T D_T ((-R e3)ᵀ Bᵀ e) sᵀ V_T``, i.e.
+      ``2 Γ_T (N V_M)ᵀ e / m`` on the interval; saturated through
+      ``λ̂_p = 2 V_M Λ̂_TTᵀ``.
+    - ``unified`` (16)–(18), velocity block: the shared diagonal ``λ̂`` gets
+      ``Γ_λ,pos diag(s) 1 (-R e3)ᵀ e / m`` = ``Γ_λ,pos Nᵀ e / m`` (the
+      attitude block adds its own part at the inner rate: a multi-rate
+      Euler discretisation of (18) with a block-diagonal Lyapunov weight).
+    - both: ``θ̂_Ap' = Γ Proj(diag(v) e / m)``, ``θ̂_d' = Γ Proj(e / m)``.
+    """
+    if not adapt:
+        S[S_V_HAT] = vx
+        S[S_V_HAT + 1] = vy
+        S[S_V_HAT + 2] = vz
+        S[S_E_POS] = 0.0
+        S[S_E_POS + 1] = 0.0
+        S[S_E_POS + 2] = 0.0
+        return
+    m = P[P_MASS]
+    px = S[S_V_PREV]
+    py = S[S_V_PREV + 1]
+    pz = S[S_V_PREV + 2]
+    # per-rotor collective effectiveness used by the force estimate
+    lam = S[S_LAM_ATT:S_LAM_ATT + 4] if unified else S[S_LAM_POS:S_LAM_POS + 4]
+    f0 = 0.0
+    f1 = 0.0
+    f2 = 0.0
+    for i in range(4):
+        f0 += S[S_N_PREV + i] * lam[i]
+        f1 += S[S_N_PREV + 4 + i] * lam[i]
+        f2 += S[S_N_PREV + 8 + i] * lam[i]
+    F0 = (f0 + px * S[S_TH_AP_POS] + S[S_TH_D_POS] - P[P_DFV] * px) / m
+    F1 = (f1 + py * S[S_TH_AP_POS + 1] + S[S_TH_D_POS + 1] - P[P_DFV + 1] * py) / m
+    F2 = (f2 + pz * S[S_TH_AP_POS + 2] + S[S_TH_D_POS + 2] - P[P_DFV + 2] * pz) / m + G
+    predictor_propagate(S, S_V_HAT, S_V_PREV, P[P_KPRED_POS], P[P_KPRED_POS + 1], P[P_KPRED_POS + 2],
+                        F0, F1, F2, dt)
+    e0 = vx - S[S_V_HAT]
+    e1 = vy - S[S_V_HAT + 1]
+    e2 = vz - S[S_V_HAT + 2]
+    S[S_E_POS] = e0
+    S[S_E_POS + 1] = e1
+    S[S_E_POS + 2] = e2
+    en = math.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
+    if en <= P[P_DZ_POS]:
+        return
+    b0 = e0 / m
+    b1 = e1 / m
+    b2 = e2 / m
+    update_theta(S, S_TH_AP_POS, px * b0, py * b1, pz * b2, P[P_G_AP_POS], P[P_AP_MAX_POS], P, en, dt)
+    update_theta(S, S_TH_D_POS, b0, b1, b2, P[P_G_D_POS], P[P_D_MAX_POS], P, en, dt)
+    gl = P[P_G_L_POS]
+    if gl <= 0.0:
+        return
+    # Nᵀ e / m  (per rotor)
+    g = (
+        S[S_N_PREV] * b0 + S[S_N_PREV + 4] * b1 + S[S_N_PREV + 8] * b2,
+        S[S_N_PREV + 1] * b0 + S[S_N_PREV + 5] * b1 + S[S_N_PREV + 9] * b2,
+        S[S_N_PREV + 2] * b0 + S[S_N_PREV + 6] * b1 + S[S_N_PREV + 10] * b2,
+        S[S_N_PREV + 3] * b0 + S[S_N_PREV + 7] * b1 + S[S_N_PREV + 11] * b2,
+    )
+    if unified:
+        for i in range(4):
+            lam[i] += dt * gl * g[i]
+        clip_lambda(lam, P)
+        return
+    # Λ̂_TT += dt Γ_T 2 V_Mᵀ g ; λ̂_p = 2 V_M Λ̂_TTᵀ ; saturate ; back
+    for k in range(4):
+        acc = 0.0
+        for i in range(4):
+            acc += P[P_VM + 4 * i + k] * g[i]
+        S[S_LTT + k] += dt * gl * 2.0 * acc
+    for i in range(4):
+        acc = 0.0
+        for k in range(4):
+            acc += P[P_VM + 4 * i + k] * S[S_LTT + k]
+        lam[i] = 2.0 * acc
+    clip_lambda(lam, P)
+    for k in range(4):
+        acc = 0.0
+        for i in range(4):
+            acc += P[P_VM + 4 * i + k] * lam[i]
+        S[S_LTT + k] = 0.5 * acc

@@ -1,0 +1,139 @@
+"""Index layout of the controller's flat parameter (P) and state (S) arrays.
+
+The compiled kernels take two float64 vectors instead of objects, so a
+controller step allocates nothing and crosses the Python boundary once.  Each
+constant is the offset of a block; the comment gives its size, unit and shape
+(row-major).  Module-level ints are compile-time constants to numba.
+"""
+
+from __future__ import annotations
+
+
+class _Blocks:
+    def __init__(self) -> None:
+        self.size = 0
+        self.names: dict[str, tuple[int, int]] = {}
+
+    def __call__(self, name: str, n: int) -> int:
+        i = self.size
+        self.size += n
+        self.names[name] = (i, n)
+        return i
+
+
+# ---------------------------------------------------------------- parameters
+_p = _Blocks()
+P_MASS = _p("mass", 1)                 # kg
+P_J = _p("J", 9)                       # kg m², 3×3
+P_JINV = _p("Jinv", 9)                 # 3×3
+P_DFV = _p("D_fv", 3)                  # N s/m, diagonal (nominal, body)
+P_DTW = _p("D_tw", 3)                  # N m s/rad, diagonal (nominal)
+P_KP = _p("kp", 3)
+P_KV = _p("kv", 3)
+P_KIV = _p("kiv", 3)
+P_XIV_MAX = _p("xiv_max", 3)
+P_VMAX_XY = _p("vmax_xy", 1)
+P_VMAX_Z = _p("vmax_z", 1)
+P_TILT_MAX = _p("tilt_max", 1)         # rad
+P_FMAX = _p("fmax", 1)                 # N
+P_FMIN = _p("fmin", 1)                 # N
+P_KATT = _p("katt", 3)
+P_WC_MAX = _p("wc_max", 3)
+P_KW = _p("kw", 3)
+P_KIW = _p("kiw", 3)
+P_XIW_MAX = _p("xiw_max", 3)
+P_WFF_TAU = _p("wff_tau", 1)           # s, 0 = no J w_c_dot feed-forward
+P_WM = _p("W_M", 12)                   # 3×4
+P_B4INV = _p("B4inv", 16)              # 4×4: [T_c, l, m, n] -> T
+P_TMAX = _p("T_max", 1)                # N
+P_THR_FAC = _p("thr_fac", 1)           # thrust-curve factor f
+P_TAU_M = _p("tau_m", 1)               # s, motor lag used by the predictor (0 = none)
+P_VM = _p("V_M", 16)                   # 4×4, columns: roll, pitch, yaw, null
+P_UMR = _p("U_Mr", 9)                  # 3×3
+P_DM = _p("D_M", 3)
+P_BL = _p("B_L", 16)                   # B_Λ (22), 4×4
+P_BLINV = _p("B_Linv", 16)
+P_F2D = _p("full2diag", 48)            # 4×12 least-squares map Λ_MM -> λ
+P_MM_LO = _p("mm_lo", 12)              # box of Λ_MM entries
+P_MM_HI = _p("mm_hi", 12)
+P_R = _p("r", 4)                       # Sherman–Morrison r = null / null[0]-scale (1 for quad-X)
+P_KPRED_ATT = _p("kpred_att", 3)
+P_KPRED_POS = _p("kpred_pos", 3)
+P_G_AP_ATT = _p("g_ap_att", 1)
+P_G_D_ATT = _p("g_d_att", 1)
+P_G_L_ATT = _p("g_l_att", 1)
+P_G_AP_POS = _p("g_ap_pos", 1)
+P_G_D_POS = _p("g_d_pos", 1)
+P_G_L_POS = _p("g_l_pos", 1)
+P_AP_MAX_ATT = _p("ap_max_att", 1)
+P_D_MAX_ATT = _p("d_max_att", 1)
+P_AP_MAX_POS = _p("ap_max_pos", 1)
+P_D_MAX_POS = _p("d_max_pos", 1)
+P_PROJ_EPS = _p("proj_eps", 1)
+P_LMIN = _p("lam_min", 1)
+P_LMAX = _p("lam_max", 1)
+P_INV_THR = _p("inv_thr", 1)
+P_DZ_ATT = _p("dz_att", 1)            # rad/s, dead zone on |e_att| (0 = off)
+P_DZ_POS = _p("dz_pos", 1)            # m/s, dead zone on |e_pos| (0 = off)
+P_SIGMA = _p("sigma", 1)
+P_EMOD = _p("emod", 1)
+P_DT_MIN = _p("dt_min", 1)
+P_DT_MAX = _p("dt_max", 1)
+P_ARCH = _p("arch", 1)                 # 0 baseline, 1 unified, 2 hierarchical
+P_PARAM = _p("param", 1)               # 0 diagonal, 1 full, 2 symmetric
+P_SIZE = _p.size
+
+ARCH_BASELINE, ARCH_UNIFIED, ARCH_HIERARCHICAL = 0, 1, 2
+PARAM_DIAGONAL, PARAM_FULL, PARAM_SYMMETRIC = 0, 1, 2
+
+# --------------------------------------------------------------------- state
+_s = _Blocks()
+S_T_OUTER = _s("t_outer", 1)           # s, time of the last outer sample (-1: none)
+S_T_INNER = _s("t_inner", 1)
+S_ARMED = _s("armed", 1)               # 1 armed
+S_LANDED = _s("landed", 1)             # 1 on ground (adaptation frozen)
+S_FROZEN = _s("frozen", 1)             # 1 adaptation frozen by the caller
+S_XIV = _s("xiv", 3)                   # position-loop integrator (m)
+S_XIW = _s("xiw", 3)                   # rate-loop integrator (rad)
+S_FC = _s("f_c", 3)                    # N, desired propeller force NED (after augmentation)
+S_FC_BL = _s("f_c_bl", 3)              # N, baseline part
+S_QD = _s("q_d", 4)                    # desired attitude
+S_WC = _s("w_c", 3)                    # rad/s, rate command
+S_WC_DOT = _s("w_c_dot", 3)            # filtered derivative
+S_TAU = _s("tau_c", 3)                 # N m, torque request after augmentation
+S_TC = _s("T_c", 1)                    # N, collective thrust request
+S_U = _s("u", 4)                       # N, rotor thrusts sent (after desaturation) = s
+S_SLAG = _s("s_lag", 4)                # N, motor-lag model of the applied thrusts
+S_SAVG = _s("s_avg", 4)                # N, applied thrust averaged over the last inner interval
+S_CMD = _s("cmd", 4)                   # normalised motor commands
+S_W_PREV = _s("w_prev", 3)             # rad/s, last measured rate
+S_F_ATT = _s("F_att", 3)               # forcing of the attitude predictor over the interval
+S_W_HAT = _s("w_hat", 3)               # attitude predictor state
+S_E_ATT = _s("e_att", 3)               # rad/s, attitude predictor error
+S_TH_AP_ATT = _s("th_ap_att", 3)
+S_TH_D_ATT = _s("th_d_att", 3)         # N m
+S_LAM_ATT = _s("lam_att", 4)           # per-rotor λ̂ of the attitude channel (diag/symmetric)
+S_LMM_SYM = _s("lmm_sym", 4)           # λ̂_MM (24)
+S_LMM_FULL = _s("lmm_full", 12)        # Λ̂_MM (3×4)
+S_V_PREV = _s("v_prev", 3)
+S_V_HAT = _s("v_hat", 3)               # position predictor state
+S_E_POS = _s("e_pos", 3)
+S_TH_AP_POS = _s("th_ap_pos", 3)
+S_TH_D_POS = _s("th_d_pos", 3)         # N
+S_LTT = _s("l_tt", 4)                  # Λ̂_TT (1×4)
+S_LAM_POS = _s("lam_pos", 4)           # unified: per-rotor λ̂ (shared) — hierarchical: 2 V_M Λ̂_TTᵀ
+S_NACC = _s("n_acc", 12)               # ∫ (-R e3) s_avgᵀ dt over the outer interval, 3×4
+S_NACC_T = _s("n_acc_t", 1)            # s, its duration
+S_N_PREV = _s("n_prev", 12)            # the average used for the last position forcing
+S_LAM_HAT = _s("lam_hat", 4)           # diag(Λ̂) reported per rotor
+S_DINV = _s("Dinv", 4)                 # allocation: D⁻¹
+S_SMV = _s("sm_v", 4)                  # allocation: v of D + r vᵀ
+S_FALLBACKS = _s("fallbacks", 1)       # count of Sherman–Morrison fallbacks
+S_REJECTED = _s("rejected", 1)         # count of rejected (non-finite) inputs
+S_SATURATED = _s("saturated", 1)       # 1 if the last allocation clipped
+S_PRED_INIT = _s("pred_init", 1)       # 1 once predictors are initialised
+S_REF = _s("ref", 10)                  # last reference: p, v, a, yaw
+S_SIZE = _s.size
+
+PARAM_BLOCKS = _p.names
+STATE_BLOCKS = _s.names

@@ -1,0 +1,181 @@
+"""The two entry points of the controller: the outer (position) and inner (attitude/rate) step.
+
+``outer_step`` runs on each position sample, ``inner_step`` on each attitude
+sample (PX4: vehicle_local_position and vehicle_attitude/angular_velocity).
+Both take the time stamp of the sample, clamp the measured ``dt`` to
+``[dt_min, dt_max]`` and reject non-finite inputs (counted in
+``S[S_REJECTED]``; the previous output stays).
+"""
+
+from __future__ import annotations
+
+import math
+
+from ..jit import kernel
+from .adaptive import attitude_predictor, position_predictor
+from .allocation import allocate, sherman_morrison_setup, thrust_to_command
+from .baseline import attitude_loop, desired_attitude, limit_force, position_loop, rate_loop
+from .layout import (
+    ARCH_BASELINE, ARCH_HIERARCHICAL, ARCH_UNIFIED, P_ARCH, P_DT_MAX, P_DT_MIN, P_FMAX, P_PARAM,
+    P_TAU_M, P_THR_FAC, P_TMAX, PARAM_DIAGONAL,
+    S_ARMED, S_CMD, S_FC, S_FC_BL, S_FROZEN, S_LAM_ATT, S_LAM_HAT, S_LAM_POS, S_LANDED, S_NACC,
+    S_NACC_T, S_N_PREV, S_REF, S_REJECTED, S_SATURATED, S_SAVG, S_SLAG, S_T_INNER, S_T_OUTER, S_TAU,
+    S_TC, S_TH_AP_ATT, S_TH_AP_POS, S_TH_D_ATT, S_TH_D_POS, S_U, S_V_PREV, S_W_PREV, S_XIV, S_XIW,
+)
+from .mathk import clamp, quat_body_z
+
+
+@kernel
+def _finite(a, b, c, d, e, f, g):
+    return (math.isfinite(a) and math.isfinite(b) and math.isfinite(c) and math.isfinite(d)
+            and math.isfinite(e) and math.isfinite(f) and math.isfinite(g))
+
+
+@kernel
+def _dt(S, i_t, P, t):
+    prev = S[i_t]
+    S[i_t] = t
+    if prev < 0.0:
+        return -1.0
+    return clamp(t - prev, P[P_DT_MIN], P[P_DT_MAX])
+
+
+@kernel
+def _adapting(S, P):
+    return (int(P[P_ARCH]) != ARCH_BASELINE and S[S_ARMED] > 0.5 and S[S_LANDED] < 0.5
+            and S[S_FROZEN] < 0.5)
+
+
+@kernel
+def outer_step(S, P, t, pos, vel, q, ref):
+    """Position loop (14) with the position P-MRAC augmentation (§5.2).
+
+    ``pos``/``vel`` NED, ``q`` [w,x,y,z] FRD→NED, ``ref`` = p_d(3), v_d(3),
+    a_d(3), yaw_d.  Leaves ``f_c`` and ``q_d`` in ``S``.  Returns 0, or -1 if
+    the input was rejected.
+    """
+    if not (_finite(t, pos[0], pos[1], pos[2], vel[0], vel[1], vel[2])
+            and _finite(q[0], q[1], q[2], q[3], ref[0], ref[1], ref[2])
+            and _finite(ref[3], ref[4], ref[5], ref[6], ref[7], ref[8], ref[9])):
+        S[S_REJECTED] += 1.0
+        return -1
+    for i in range(10):
+        S[S_REF + i] = ref[i]
+    dt = _dt(S, S_T_OUTER, P, t)
+    arch = int(P[P_ARCH])
+    first = dt < 0.0
+    if first:
+        dt = 0.0
+    # interval average of (-R e3) sᵀ accumulated by the inner loop; without it
+    # (no inner sample since the last outer one) the predictor only re-syncs
+    have_n = S[S_NACC_T] > 0.0
+    if have_n:
+        for j in range(12):
+            S[S_N_PREV + j] = S[S_NACC + j] / S[S_NACC_T]
+            S[S_NACC + j] = 0.0
+        S[S_NACC_T] = 0.0
+    if arch != ARCH_BASELINE:
+        position_predictor(S, P, arch == ARCH_UNIFIED, vel[0], vel[1], vel[2], dt,
+                           _adapting(S, P) and not first and have_n)
+    integrate = S[S_ARMED] > 0.5 and S[S_LANDED] < 0.5
+    position_loop(S, P, pos[0], pos[1], pos[2], vel[0], vel[1], vel[2], ref, dt, integrate)
+    fx = S[S_FC_BL]
+    fy = S[S_FC_BL + 1]
+    fz = S[S_FC_BL + 2]
+    if arch != ARCH_BASELINE:
+        # f_c <- f_c,bl - (φ_x θ̂_Ap + θ̂_d)
+        fx -= vel[0] * S[S_TH_AP_POS] + S[S_TH_D_POS]
+        fy -= vel[1] * S[S_TH_AP_POS + 1] + S[S_TH_D_POS + 1]
+        fz -= vel[2] * S[S_TH_AP_POS + 2] + S[S_TH_D_POS + 2]
+    limit_force(S, P, fx, fy, fz)
+    desired_attitude(S, ref[9])
+    S[S_V_PREV] = vel[0]
+    S[S_V_PREV + 1] = vel[1]
+    S[S_V_PREV + 2] = vel[2]
+    return 0
+
+
+@kernel
+def inner_step(S, P, t, q, omega, mix):
+    """Attitude and rate loops (15), attitude P-MRAC (§5.1), adaptive allocation (§6).
+
+    Leaves the rotor thrusts (N) in ``S[S_U]`` and the normalised motor
+    commands in ``S[S_CMD]``.  Returns 1 if a rotor is on a limit, 0 if not,
+    -1 if the input was rejected.
+    """
+    if not (_finite(t, q[0], q[1], q[2], q[3], omega[0], omega[1]) and math.isfinite(omega[2])):
+        S[S_REJECTED] += 1.0
+        return -1
+    dt = _dt(S, S_T_INNER, P, t)
+    first = dt < 0.0
+    if first:
+        dt = 0.0
+    arch = int(P[P_ARCH])
+    armed = S[S_ARMED] > 0.5
+    landed = S[S_LANDED] > 0.5
+    # applied thrust over the interval: motor-lag model driven by what was sent
+    tau = P[P_TAU_M]
+    for i in range(4):
+        u = S[S_U + i]
+        s0 = S[S_SLAG + i]
+        if tau > 0.0 and dt > 0.0:
+            a = math.exp(-dt / tau)
+            S[S_SLAG + i] = u + (s0 - u) * a
+            S[S_SAVG + i] = u + (s0 - u) * tau / dt * (1.0 - a)
+        else:
+            S[S_SLAG + i] = u
+            S[S_SAVG + i] = u
+    bzx, bzy, bzz = quat_body_z(q[0], q[1], q[2], q[3])
+    for i in range(4):
+        sa = S[S_SAVG + i] * dt
+        S[S_NACC + i] -= bzx * sa
+        S[S_NACC + 4 + i] -= bzy * sa
+        S[S_NACC + 8 + i] -= bzz * sa
+    S[S_NACC_T] += dt
+    if arch != ARCH_BASELINE:
+        param = int(P[P_PARAM]) if arch == ARCH_HIERARCHICAL else PARAM_DIAGONAL
+        attitude_predictor(S, P, param, omega[0], omega[1], omega[2], S[S_SAVG:S_SAVG + 4], dt,
+                           _adapting(S, P) and not first)
+    S[S_W_PREV] = omega[0]
+    S[S_W_PREV + 1] = omega[1]
+    S[S_W_PREV + 2] = omega[2]
+    if not armed:
+        for i in range(3):
+            S[S_XIW + i] = 0.0
+            S[S_XIV + i] = 0.0
+        for i in range(4):
+            S[S_U + i] = 0.0
+            S[S_CMD + i] = 0.0
+        S[S_TC] = 0.0
+        return 0
+    attitude_loop(S, P, q[0], q[1], q[2], q[3], dt)
+    t0, t1, t2 = rate_loop(S, P, omega[0], omega[1], omega[2], dt, not landed)
+    if arch != ARCH_BASELINE:
+        # τ_c <- τ_c,bl - (φ_x θ̂_Ap + θ̂_d)
+        t0 -= omega[0] * S[S_TH_AP_ATT] + S[S_TH_D_ATT]
+        t1 -= omega[1] * S[S_TH_AP_ATT + 1] + S[S_TH_D_ATT + 1]
+        t2 -= omega[2] * S[S_TH_AP_ATT + 2] + S[S_TH_D_ATT + 2]
+    S[S_TAU] = t0
+    S[S_TAU + 1] = t1
+    S[S_TAU + 2] = t2
+    # collective thrust: projection of f_c on the current body axis, T_c = -f_cᵀ R e3
+    Tc = clamp(-(S[S_FC] * bzx + S[S_FC + 1] * bzy + S[S_FC + 2] * bzz), 0.0, P[P_FMAX])
+    S[S_TC] = Tc
+    lam_att = S[S_LAM_ATT:S_LAM_ATT + 4]
+    lam_pos = S[S_LAM_POS:S_LAM_POS + 4]
+    mode = 0
+    if arch == ARCH_UNIFIED:
+        mode = 1
+        for i in range(4):
+            S[S_LAM_HAT + i] = lam_att[i]
+    elif arch == ARCH_HIERARCHICAL:
+        mode = 2
+        sherman_morrison_setup(S, P, lam_att, lam_pos)
+        for i in range(4):
+            S[S_LAM_HAT + i] = 0.75 * lam_att[i] + 0.25 * lam_pos[i]
+    u = S[S_U:S_U + 4]
+    sat = allocate(S, P, mode, lam_att, Tc, t0, t1, t2, mix, u)
+    S[S_SATURATED] = sat
+    for i in range(4):
+        S[S_CMD + i] = thrust_to_command(u[i], P[P_TMAX], P[P_THR_FAC])
+    return sat
