@@ -31,6 +31,13 @@ class ControllerError(ValueError):
     """A controller cannot be built for this vehicle/configuration."""
 
 
+def _state_limit(limit, gain) -> np.ndarray:
+    """Integrator state clamp from a clamp on its output ``|K_i x_i| <= limit``."""
+    lim = np.asarray(limit, dtype=float)
+    k = np.asarray(gain, dtype=float)
+    return np.where(k > 0.0, lim / np.where(k > 0.0, k, 1.0), 0.0)
+
+
 def build_parameters(vehicle: VehicleConfig, config: ControllerConfig, architecture: str) -> np.ndarray:
     """Pack the parameter vector ``P`` (see :mod:`pmrac_mav.core.layout`)."""
     if architecture not in ARCHITECTURES:
@@ -62,7 +69,7 @@ def build_parameters(vehicle: VehicleConfig, config: ControllerConfig, architect
     put(L.P_KP, pos.kp)
     put(L.P_KV, pos.kv)
     put(L.P_KIV, pos.kiv)
-    put(L.P_XIV_MAX, pos.integrator_limit)
+    put(L.P_XIV_MAX, _state_limit(pos.integrator_limit_n, pos.kiv))
     put(L.P_VMAX_XY, pos.vel_max_xy_m_s)
     put(L.P_VMAX_Z, pos.vel_max_z_m_s)
     put(L.P_TILT_MAX, math.radians(pos.tilt_max_deg))
@@ -73,7 +80,7 @@ def build_parameters(vehicle: VehicleConfig, config: ControllerConfig, architect
     put(L.P_WC_MAX, att.rate_max_rad_s)
     put(L.P_KW, att.kw)
     put(L.P_KIW, att.kiw)
-    put(L.P_XIW_MAX, att.integrator_limit)
+    put(L.P_XIW_MAX, _state_limit(att.integrator_limit_n_m, att.kiw))
     put(L.P_WFF_TAU, att.rate_ff_tau_s)
     put(L.P_WM, W_M)
     put(L.P_B4INV, eff.allocation_matrix(vehicle))

@@ -62,8 +62,9 @@ def test_update_theta_keeps_the_bound(vehicle):
     ctrl = Controller(vehicle, architecture="hierarchical")
     S, P = ctrl.S, ctrl.P
     theta_max = 0.5
+    P[L.P_G_D_POS:L.P_G_D_POS + 3] = 50.0
     for _ in range(20000):
-        update_theta(S, L.S_TH_D_POS, 3.0, -2.0, 1.0, 50.0, theta_max, P, 1.0, 0.001)
+        update_theta(S, L.S_TH_D_POS, 3.0, -2.0, 1.0, P, L.P_G_D_POS, theta_max, 1.0, 0.001)
     n = np.linalg.norm(S[L.S_TH_D_POS:L.S_TH_D_POS + 3])
     assert n <= theta_max + 1e-12
     assert n > 0.9 * theta_max  # it did move to the boundary
@@ -155,8 +156,10 @@ def test_predictor_error_decays_like_minus_k_e(vehicle, k_dt):
     k = k_dt / dt
     P[L.P_KPRED_ATT:L.P_KPRED_ATT + 3] = k
     P[L.P_KPRED_POS:L.P_KPRED_POS + 3] = k
-    for i in (L.P_G_AP_ATT, L.P_G_D_ATT, L.P_G_L_ATT, L.P_G_AP_POS, L.P_G_D_POS, L.P_G_L_POS):
-        P[i] = 0.0
+    for i in (L.P_G_AP_ATT, L.P_G_D_ATT, L.P_G_AP_POS, L.P_G_D_POS):
+        P[i:i + 3] = 0.0
+    P[L.P_G_L_ATT] = 0.0
+    P[L.P_G_L_POS] = 0.0
     hover = vehicle.mass_kg * 9.80665 / 4
     s = np.full(4, hover)  # zero torque, thrust balances gravity: the true plant stays at rest
     S[L.S_W_PREV:L.S_W_PREV + 3] = 0.0

@@ -20,11 +20,12 @@ PARAMETRISATIONS = ("diagonal", "full", "symmetric")
 class PositionGains:
     """Outer loop, thesis (14): P on position, PI on velocity (NED)."""
 
-    kp: tuple[float, ...] = param((1.6, 1.6, 2.0), unit="1/s", lo=0.0, hi=50.0, shape=3, doc="K_p, N E D")
+    kp: tuple[float, ...] = param((1.8, 1.8, 2.0), unit="1/s", lo=0.0, hi=50.0, shape=3, doc="K_p, N E D")
     kv: tuple[float, ...] = param((4.5, 4.5, 6.0), unit="N s/m", lo=0.0, hi=500.0, shape=3, doc="K_v")
-    kiv: tuple[float, ...] = param((2.0, 2.0, 4.0), unit="N/m", lo=0.0, hi=500.0, shape=3, doc="K_iv")
-    integrator_limit: tuple[float, ...] = param(
-        (1.0, 1.0, 1.5), unit="m", lo=0.0, hi=100.0, shape=3, doc="anti-windup clamp on x_iv"
+    kiv: tuple[float, ...] = param((0.6, 0.6, 4.0), unit="N/m", lo=0.0, hi=500.0, shape=3, doc="K_iv")
+    integrator_limit_n: tuple[float, ...] = param(
+        (7.0, 7.0, 7.0), unit="N", lo=0.0, hi=1000.0, shape=3,
+        doc="anti-windup clamp on the integral force |K_iv x_iv|"
     )
     vel_max_xy_m_s: float = param(5.0, unit="m/s", lo=0.1, hi=50.0, doc="sat_vmax, horizontal")
     vel_max_z_m_s: float = param(3.0, unit="m/s", lo=0.1, hi=20.0, doc="sat_vmax, vertical")
@@ -43,8 +44,9 @@ class AttitudeGains:
     )
     kw: tuple[float, ...] = param((0.30, 0.30, 0.20), unit="N m s/rad", lo=0.0, hi=50.0, shape=3, doc="K_w")
     kiw: tuple[float, ...] = param((0.30, 0.30, 0.10), unit="N m/rad", lo=0.0, hi=50.0, shape=3, doc="K_iw")
-    integrator_limit: tuple[float, ...] = param(
-        (0.5, 0.5, 0.5), unit="rad", lo=0.0, hi=10.0, shape=3, doc="anti-windup clamp on x_iw"
+    integrator_limit_n_m: tuple[float, ...] = param(
+        (0.4, 0.4, 0.1), unit="N m", lo=0.0, hi=100.0, shape=3,
+        doc="anti-windup clamp on the integral torque |K_iw x_iw|"
     )
     rate_ff_tau_s: float = param(
         0.0, unit="s", lo=0.0, hi=1.0, doc="filter of the J w_c_dot feed-forward; 0 disables it"
@@ -56,8 +58,8 @@ class SubsystemAdaptation:
     """Predictor and update-law gains of one subsystem (attitude or position)."""
 
     k_pred: tuple[float, ...] = param(unit="1/s", lo=0.0, hi=1e4, shape=3, doc="K_pred (L = A + K_pred)")
-    gamma_theta_ap: float = param(unit="", lo=0.0, hi=1e6, doc="Γ for θ_Ap (damping mismatch)")
-    gamma_theta_d: float = param(unit="", lo=0.0, hi=1e6, doc="Γ for θ_d (disturbance)")
+    gamma_theta_ap: tuple[float, ...] = param(lo=0.0, hi=1e6, shape=3, doc="diagonal Γ for θ_Ap (damping mismatch)")
+    gamma_theta_d: tuple[float, ...] = param(lo=0.0, hi=1e6, shape=3, doc="diagonal Γ for θ_d (disturbance)")
     gamma_lambda: float = param(unit="", lo=0.0, hi=1e6, doc="Γ for the effectiveness estimate")
     theta_ap_max: float = param(unit="", lo=1e-6, hi=1e6, doc="projection bound |θ_Ap|")
     theta_d_max: float = param(unit="N or N m", lo=1e-6, hi=1e6, doc="projection bound |θ_d|")
@@ -74,15 +76,15 @@ class AdaptiveConfig:
     )
     attitude: SubsystemAdaptation = param(
         default_factory=lambda: SubsystemAdaptation(
-            k_pred=(40.0, 40.0, 40.0), gamma_theta_ap=0.0, gamma_theta_d=2e-4,
-            gamma_lambda=4.0, theta_ap_max=0.05, theta_d_max=0.5,
+            k_pred=(40.0, 40.0, 40.0), gamma_theta_ap=(0.0, 0.0, 0.0), gamma_theta_d=(2e-4, 2e-4, 2e-4),
+            gamma_lambda=1.0, theta_ap_max=0.05, theta_d_max=0.5,
         ),
         doc="attitude subsystem (§5.1)",
     )
     position: SubsystemAdaptation = param(
         default_factory=lambda: SubsystemAdaptation(
-            k_pred=(10.0, 10.0, 10.0), gamma_theta_ap=0.0, gamma_theta_d=20.0,
-            gamma_lambda=2.0, theta_ap_max=2.0, theta_d_max=8.0,
+            k_pred=(40.0, 40.0, 40.0), gamma_theta_ap=(0.0, 0.0, 0.0), gamma_theta_d=(1000.0, 1000.0, 5.0),
+            gamma_lambda=1.0, theta_ap_max=2.0, theta_d_max=8.0,
         ),
         doc="position subsystem (§5.2)",
     )

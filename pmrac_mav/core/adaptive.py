@@ -63,14 +63,21 @@ def projection(t0, t1, t2, y0, y1, y2, theta_max, eps):
 
 
 @kernel
-def update_theta(S, i0, y0, y1, y2, gamma, theta_max, P, e_norm, dt):
+def update_theta(S, i0, y0, y1, y2, P, i_gamma, theta_max, e_norm, dt):
     """``θ̂ += dt Γ Proj(θ̂, y - σθ̂ - σ_e|e|θ̂)`` for the 3-vector at ``S[i0:i0+3]``.
+
+    ``Γ = diag(P[i_gamma:i_gamma+3])``; the projection is applied to ``y``
+    (Lavretsky–Wise with a diagonal Γ project ``Γ y``; with the bound
+    enforced radially below this makes no difference to the guarantee).
 
     The optional σ- and e-modification leakages (off by default) are applied
     before projection.  Forward Euler can step a hair past the projection
     boundary, so the result is finally clamped radially to ``θ_max``.
     """
-    if gamma <= 0.0:
+    g0 = P[i_gamma]
+    g1 = P[i_gamma + 1]
+    g2 = P[i_gamma + 2]
+    if g0 <= 0.0 and g1 <= 0.0 and g2 <= 0.0:
         return
     t0 = S[i0]
     t1 = S[i0 + 1]
@@ -81,9 +88,9 @@ def update_theta(S, i0, y0, y1, y2, gamma, theta_max, P, e_norm, dt):
         y1 -= leak * t1
         y2 -= leak * t2
     p0, p1, p2 = projection(t0, t1, t2, y0, y1, y2, theta_max, P[P_PROJ_EPS])
-    t0 += dt * gamma * p0
-    t1 += dt * gamma * p1
-    t2 += dt * gamma * p2
+    t0 += dt * g0 * p0
+    t1 += dt * g1 * p1
+    t2 += dt * g2 * p2
     n = math.sqrt(t0 * t0 + t1 * t1 + t2 * t2)
     if n > theta_max:
         t0 *= theta_max / n
@@ -210,8 +217,8 @@ def attitude_predictor(S, P, param, wx, wy, wz, s_avg, dt, adapt):
     b0 = P[P_JINV] * e0 + P[P_JINV + 1] * e1 + P[P_JINV + 2] * e2
     b1 = P[P_JINV + 3] * e0 + P[P_JINV + 4] * e1 + P[P_JINV + 5] * e2
     b2 = P[P_JINV + 6] * e0 + P[P_JINV + 7] * e1 + P[P_JINV + 8] * e2
-    update_theta(S, S_TH_AP_ATT, px * b0, py * b1, pz * b2, P[P_G_AP_ATT], P[P_AP_MAX_ATT], P, en, dt)
-    update_theta(S, S_TH_D_ATT, b0, b1, b2, P[P_G_D_ATT], P[P_D_MAX_ATT], P, en, dt)
+    update_theta(S, S_TH_AP_ATT, px * b0, py * b1, pz * b2, P, P_G_AP_ATT, P[P_AP_MAX_ATT], en, dt)
+    update_theta(S, S_TH_D_ATT, b0, b1, b2, P, P_G_D_ATT, P[P_D_MAX_ATT], en, dt)
     gl = P[P_G_L_ATT]
     if gl <= 0.0:
         return
@@ -272,6 +279,70 @@ def attitude_predictor(S, P, param, wx, wy, wz, s_avg, dt, adapt):
     clip_lambda(lam, P)
 
 
+@kernel
+def combine_hierarchical(S, P, param):
+    """Hierarchical estimate: each independent parameter from the predictor that observes it.
+
+    For a diagonal ``Λ`` (what the allocator's form (27) assumes) the 4×4
+    matrix ``M = V_Mᵀ Λ V_M`` is symmetric with four distinct entries (22):
+    its first three rows are ``Λ_MM``, its last row is ``Λ_TT``.  In hover
+    (``V_Mᵀ s ≈ (0, 0, 0, 2 s̄)``):
+
+    - the attitude predictor sees ``Λ_MM[:, 3]`` (a weak rotor at hover
+      thrust is a torque) — the three pattern entries ``λ_MM2..4``;
+    - the position predictor sees ``Λ_TT[3]`` (collective thrust) — the
+      mean ``λ_MM1``; its cross terms ``Λ_TT[0:3]`` are not excited;
+    - the attitude predictor sees ``λ_MM1`` only through the torque gain,
+      weakly, so it drifts on sensor noise (measured: +15 % over 60 s of
+      noisy hover).
+
+    So the combined estimate takes ``Λ_TT[0:3] := Λ_MM[0:3, 3]`` from the
+    attitude channel and the mean from the position channel, and writes the
+    consistent per-rotor ``λ̂`` back to both channels.  A deviation from the
+    thesis, which combines the two estimates as they are; with it
+    ``Λ̂ = V_Mr Λ̂_MM V_Mᵀ + V_Tr Λ̂_TT V_Mᵀ`` is diagonal (``v = 0`` in (27)).
+    """
+    # Λ_TT[0:3] from the attitude estimate
+    if param == PARAM_FULL:
+        for k in range(3):
+            S[S_LTT + k] = S[S_LMM_FULL + 4 * k + 3]
+    else:
+        for k in range(3):
+            acc = 0.0
+            for i in range(4):
+                acc += P[P_VM + 4 * i + k] * S[S_LAM_ATT + i] * P[P_VM + 4 * i + 3]
+            S[S_LTT + k] = acc
+    # λ̂ = 2 V_M Λ_TTᵀ (mean from Λ_TT[3], patterns from the attitude channel)
+    lam = S[S_LAM_POS:S_LAM_POS + 4]
+    for i in range(4):
+        acc = 0.0
+        for k in range(4):
+            acc += P[P_VM + 4 * i + k] * S[S_LTT + k]
+        lam[i] = 2.0 * acc
+    clip_lambda(lam, P)
+    for k in range(4):
+        acc = 0.0
+        for i in range(4):
+            acc += P[P_VM + 4 * i + k] * lam[i]
+        S[S_LTT + k] = 0.5 * acc
+    # write the same λ̂ back to the attitude channel
+    for i in range(4):
+        S[S_LAM_ATT + i] = lam[i]
+    if param == PARAM_SYMMETRIC:
+        for k in range(4):
+            acc = 0.0
+            for i in range(4):
+                acc += P[P_BL + 4 * k + i] * lam[i]
+            S[S_LMM_SYM + k] = acc
+    elif param == PARAM_FULL:
+        # keep the 12-parameter estimate, shift its mean entries (the diagonal of Λ_MM)
+        for j in range(3):
+            acc = 0.0
+            for i in range(4):
+                acc += P[P_VM + 4 * i + j] * lam[i] * P[P_VM + 4 * i + j]
+            S[S_LMM_FULL + 4 * j + j] = acc
+
+
 # ---------------------------------------------------------- position (3.6, NED)
 @kernel
 def position_predictor(S, P, unified, vx, vy, vz, dt, adapt):
@@ -330,8 +401,8 @@ def position_predictor(S, P, unified, vx, vy, vz, dt, adapt):
     b0 = e0 / m
     b1 = e1 / m
     b2 = e2 / m
-    update_theta(S, S_TH_AP_POS, px * b0, py * b1, pz * b2, P[P_G_AP_POS], P[P_AP_MAX_POS], P, en, dt)
-    update_theta(S, S_TH_D_POS, b0, b1, b2, P[P_G_D_POS], P[P_D_MAX_POS], P, en, dt)
+    update_theta(S, S_TH_AP_POS, px * b0, py * b1, pz * b2, P, P_G_AP_POS, P[P_AP_MAX_POS], en, dt)
+    update_theta(S, S_TH_D_POS, b0, b1, b2, P, P_G_D_POS, P[P_D_MAX_POS], en, dt)
     gl = P[P_G_L_POS]
     if gl <= 0.0:
         return

@@ -59,11 +59,11 @@ P_MM_HI = _p("mm_hi", 12)
 P_R = _p("r", 4)                       # Sherman–Morrison r = null / null[0]-scale (1 for quad-X)
 P_KPRED_ATT = _p("kpred_att", 3)
 P_KPRED_POS = _p("kpred_pos", 3)
-P_G_AP_ATT = _p("g_ap_att", 1)
-P_G_D_ATT = _p("g_d_att", 1)
+P_G_AP_ATT = _p("g_ap_att", 3)              # per axis
+P_G_D_ATT = _p("g_d_att", 3)              # per axis
 P_G_L_ATT = _p("g_l_att", 1)
-P_G_AP_POS = _p("g_ap_pos", 1)
-P_G_D_POS = _p("g_d_pos", 1)
+P_G_AP_POS = _p("g_ap_pos", 3)              # per axis
+P_G_D_POS = _p("g_d_pos", 3)              # per axis
 P_G_L_POS = _p("g_l_pos", 1)
 P_AP_MAX_ATT = _p("ap_max_att", 1)
 P_D_MAX_ATT = _p("d_max_att", 1)

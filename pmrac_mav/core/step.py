@@ -12,7 +12,7 @@ from __future__ import annotations
 import math
 
 from ..jit import kernel
-from .adaptive import attitude_predictor, position_predictor
+from .adaptive import attitude_predictor, position_predictor, combine_hierarchical
 from .allocation import allocate, sherman_morrison_setup, thrust_to_command
 from .baseline import attitude_loop, desired_attitude, limit_force, position_loop, rate_loop
 from .layout import (
@@ -74,6 +74,8 @@ def outer_step(S, P, t, pos, vel, q, ref):
             S[S_N_PREV + j] = S[S_NACC + j] / S[S_NACC_T]
             S[S_NACC + j] = 0.0
         S[S_NACC_T] = 0.0
+    if arch == ARCH_HIERARCHICAL:
+        combine_hierarchical(S, P, int(P[P_PARAM]))
     if arch != ARCH_BASELINE:
         position_predictor(S, P, arch == ARCH_UNIFIED, vel[0], vel[1], vel[2], dt,
                            _adapting(S, P) and not first and have_n)

@@ -1,0 +1,136 @@
+"""Flight log: one row per outer-loop tick, columns documented in :data:`LOG_COLUMNS`.
+
+Saved as CSV (``# key: value`` metadata lines, then a header row) or NPZ
+(``data`` 2-D array, ``columns``, ``meta`` JSON), chosen by the file suffix.
+Both load back with :meth:`FlightLog.load`.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from ..core import layout as L
+
+
+def _cols(prefix, names):
+    return [f"{prefix}_{n}" for n in names]
+
+
+NED = ("n", "e", "d")
+FRD = ("x", "y", "z")
+ROTORS = ("1", "2", "3", "4")
+LOG_COLUMNS: tuple[tuple[str, str], ...] = tuple(
+    [("t_s", "time (s)")]
+    + [(c, "true position NED (m)") for c in _cols("pos", NED)]
+    + [(c, "reference position NED (m)") for c in _cols("ref", NED)]
+    + [(c, "true velocity NED (m/s)") for c in _cols("vel", NED)]
+    + [(c, "true attitude, roll/pitch/yaw (rad, ZYX Euler)") for c in ("roll", "pitch", "yaw")]
+    + [(c, "rotor thrust sent by the controller (N)") for c in _cols("thrust_cmd", ROTORS)]
+    + [(c, "rotor thrust actually produced, lambda x motor (N)") for c in _cols("thrust_act", ROTORS)]
+    + [(c, "true rotor efficiency lambda") for c in _cols("lambda_true", ROTORS)]
+    + [(c, "estimated effectiveness diag(Lambda_hat) (1 for baseline)") for c in _cols("lambda_hat", ROTORS)]
+    + [(c, "position disturbance estimate theta_d,pos NED (N)") for c in _cols("theta_d_pos", NED)]
+    + [(c, "attitude disturbance estimate theta_d,att FRD (N m)") for c in _cols("theta_d_att", FRD)]
+    + [(c, "position predictor error v - v_hat (m/s)") for c in _cols("e_pos", NED)]
+    + [(c, "attitude predictor error w - w_hat (rad/s)") for c in _cols("e_att", FRD)]
+    + [(c, "wind velocity NED (m/s)") for c in _cols("wind", NED)]
+    + [("saturated", "1 if a rotor was on a limit at the last inner tick")]
+)
+COLUMN_NAMES = tuple(c for c, _ in LOG_COLUMNS)
+IDX = {c: i for i, c in enumerate(COLUMN_NAMES)}
+
+
+def _euler(q):
+    w, x, y, z = q
+    roll = math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
+    pitch = math.asin(max(-1.0, min(1.0, 2.0 * (w * y - z * x))))
+    yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+    return roll, pitch, yaw
+
+
+class FlightLog:
+    """A table of floats with named columns and run metadata."""
+
+    def __init__(self, data: np.ndarray, meta: dict | None = None, columns=COLUMN_NAMES):
+        self.data = data
+        self.meta = dict(meta or {})
+        self.columns = tuple(columns)
+        self._idx = {c: i for i, c in enumerate(self.columns)}
+
+    @classmethod
+    def allocate(cls, n_rows: int, meta: dict | None = None) -> "FlightLog":
+        return cls(np.full((n_rows, len(COLUMN_NAMES)), np.nan), meta)
+
+    def __len__(self) -> int:
+        return self.data.shape[0]
+
+    def col(self, name: str) -> np.ndarray:
+        return self.data[:, self._idx[name]]
+
+    def cols(self, prefix: str, names=NED) -> np.ndarray:
+        return np.column_stack([self.col(f"{prefix}_{n}") for n in names])
+
+    @property
+    def t(self) -> np.ndarray:
+        return self.col("t_s")
+
+    def record(self, i: int, t: float, plant, ctrl, ref_pos, wind_ned) -> None:
+        """Fill row ``i`` from the plant truth and the controller state (no allocation of note)."""
+        x = plant.x
+        S = ctrl.S
+        r = self.data[i]
+        r[0] = t
+        r[1:4] = x[0:3]
+        r[4:7] = ref_pos
+        r[7:10] = x[3:6]
+        r[10:13] = _euler(x[6:10])
+        r[13:17] = S[L.S_U:L.S_U + 4]
+        r[17:21] = plant.lam * x[13:17]
+        r[21:25] = plant.lam
+        r[25:29] = S[L.S_LAM_HAT:L.S_LAM_HAT + 4]
+        r[29:32] = S[L.S_TH_D_POS:L.S_TH_D_POS + 3]
+        r[32:35] = S[L.S_TH_D_ATT:L.S_TH_D_ATT + 3]
+        r[35:38] = S[L.S_E_POS:L.S_E_POS + 3]
+        r[38:41] = S[L.S_E_ATT:L.S_E_ATT + 3]
+        r[41:44] = wind_ned
+        r[44] = S[L.S_SATURATED]
+
+    def truncate(self, n: int) -> None:
+        self.data = self.data[:n]
+
+    # ------------------------------------------------------------------ files
+    def save(self, path: str | Path) -> Path:
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        if path.suffix == ".npz":
+            np.savez_compressed(path, data=self.data, columns=np.array(self.columns),
+                                meta=json.dumps(self.meta))
+        else:
+            with path.open("w") as fh:
+                for k, v in self.meta.items():
+                    fh.write(f"# {k}: {v}\n")
+                fh.write(",".join(self.columns) + "\n")
+                np.savetxt(fh, self.data, delimiter=",", fmt="%.9g")
+                fh.flush()
+        return path
+
+    @classmethod
+    def load(cls, path: str | Path) -> "FlightLog":
+        path = Path(path)
+        if path.suffix == ".npz":
+            with np.load(path, allow_pickle=False) as z:
+                return cls(z["data"], json.loads(str(z["meta"])), [str(c) for c in z["columns"]])
+        meta = {}
+        with path.open() as fh:
+            line = fh.readline()
+            while line.startswith("#"):
+                k, _, v = line[1:].partition(":")
+                meta[k.strip()] = v.strip()
+                line = fh.readline()
+            columns = line.strip().split(",")
+            data = np.loadtxt(fh, delimiter=",", ndmin=2)
+        return cls(data, meta, columns)

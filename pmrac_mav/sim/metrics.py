@@ -1,0 +1,72 @@
+"""Flight metrics (INTERFACES §5) and step-response figures of merit."""
+
+from __future__ import annotations
+
+import numpy as np
+
+SETTLE_BAND_M = 0.1
+
+
+def _position_error(log) -> np.ndarray:
+    return log.cols("pos") - log.cols("ref")
+
+
+def flight_metrics(log, first_event_s: float | None, last_event_s: float | None,
+                   adaptive: bool) -> dict:
+    """Peak/RMS position error, post-event peak, settling after the last event, final estimates.
+
+    ``post_event_peak_m`` is the largest error after the first event (null if
+    there is none); ``settle_s`` the time after the last event (or after t = 0
+    if there are no events) until the error stays under 0.1 m (null if never).
+    """
+    t = log.t
+    err = _position_error(log)
+    norm = np.linalg.norm(err, axis=1)
+    out: dict = {}
+    if len(t) == 0:
+        return {"pos_err_peak_m": None, "pos_err_rms_m": None, "pos_err_peak_ned_m": None,
+                "post_event_peak_m": None, "settle_s": None, "lambda_true_final": None,
+                "lambda_hat_final": None, "theta_d_pos_hat_final_n": None}
+    out["pos_err_peak_m"] = float(norm.max())
+    out["pos_err_rms_m"] = float(np.sqrt(np.mean(norm ** 2)))
+    out["pos_err_peak_ned_m"] = np.abs(err).max(axis=0).tolist()
+    if first_event_s is not None and np.any(t >= first_event_s):
+        out["post_event_peak_m"] = float(norm[t >= first_event_s].max())
+    else:
+        out["post_event_peak_m"] = None
+    t_ref = last_event_s if last_event_s is not None else 0.0
+    out["settle_s"] = settle_time(t, norm, t_ref, SETTLE_BAND_M)
+    out["lambda_true_final"] = log.cols("lambda_true", ("1", "2", "3", "4"))[-1].tolist()
+    out["lambda_hat_final"] = (log.cols("lambda_hat", ("1", "2", "3", "4"))[-1].tolist()
+                               if adaptive else None)
+    out["theta_d_pos_hat_final_n"] = log.cols("theta_d_pos")[-1].tolist() if adaptive else None
+    return out
+
+
+def settle_time(t: np.ndarray, err: np.ndarray, t_ref: float, band: float) -> float | None:
+    """Time after ``t_ref`` from which ``err`` stays within ``band`` to the end (None if never)."""
+    mask = t >= t_ref
+    if not np.any(mask):
+        return None
+    tt = t[mask]
+    ee = err[mask]
+    outside = np.nonzero(ee >= band)[0]
+    if len(outside) == 0:
+        return 0.0
+    last = outside[-1]
+    if last == len(ee) - 1:
+        return None
+    return float(tt[last + 1] - t_ref)
+
+
+def step_response(t: np.ndarray, y: np.ndarray, t_step: float, y0: float, y1: float,
+                  band_frac: float = 0.02) -> dict:
+    """Overshoot (fraction of the step) and 2 % settling time of a step from y0 to y1 at t_step."""
+    mask = t >= t_step
+    tt = t[mask] - t_step
+    yy = (y[mask] - y0) / (y1 - y0)
+    overshoot = max(0.0, float(yy.max() - 1.0))
+    err = np.abs(yy - 1.0)
+    s = settle_time(tt, err, 0.0, band_frac)
+    rise = tt[np.argmax(yy >= 0.9)] if np.any(yy >= 0.9) else None
+    return {"overshoot_frac": overshoot, "settle_2pct_s": s, "rise_90pct_s": float(rise) if rise is not None else None}

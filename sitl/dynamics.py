@@ -1,0 +1,425 @@
+"""6-DOF rigid-body quadrotor dynamics, DESIGN §3 (thesis (12)).
+
+Everything the SITL integrates lives in one flat float64 state vector ``x``
+and one flat float64 parameter vector ``prm``; the kernels below are numba
+``@kernel`` functions in explicit scalar arithmetic and allocate nothing.
+
+State layout (``STATE_SIZE = 17``)::
+
+    x[X_POS   : X_POS+3]    position NED (m)
+    x[X_VEL   : X_VEL+3]    velocity NED (m/s)
+    x[X_Q     : X_Q+4]      attitude quaternion [w, x, y, z] (Hamilton), R(q) maps FRD -> NED
+    x[X_OMEGA : X_OMEGA+3]  body rates FRD (rad/s)
+    x[X_MOTOR : X_MOTOR+4]  motor thrust after the first-order lag, before efficiency (N)
+
+Equations (DESIGN §3)::
+
+    p_dot   = v
+    m v_dot = m g e3 - R D_fv Rᵀ (v - w_wind) + f_prop + f_ext
+    J w_dot = -w × J w - D_tw w + tau_prop + tau_ext
+    q_dot   = ½ q ⊗ (0, w)
+    f_prop  = -(Σ T_act,i) R e3,   tau_prop = W_M T_act,   T_act,i = lam_i T_m,i
+    T_m_dot = (clip(T_cmd, 0, T_max) - T_m) / tau_m
+
+The rigid body is integrated with classical fixed-step RK4.  The motor lag is
+linear with a command held over the step, so it is solved exactly
+(``T_m(t+h) = c + (T_m(t) - c) e^{-h/tau_m}``) and the RK4 stages use the
+exact motor thrust at their stage times; this is stable for any
+``dt / tau_m`` and ``tau_m = 0`` means an instantaneous motor.  ``D_fv`` is
+given in the body frame (PX4 SIH's ``SIH_KDV`` is isotropic, where the
+rotation does not matter).  The quaternion is renormalised after each step.
+
+Ground model (simple, deliberately): the ground is the plane
+``z = ground_z`` (NED, so "below ground" means ``z > ground_z``).  After each
+step, if the vehicle is at or below the ground its height is clamped to the
+ground and any downward velocity is removed (the removed speed is stored in
+``work[W_IMPACT]`` for the crash check).  While touching the ground with a
+net force that does not lift it (vertical acceleration ``>= 0`` in NED) it
+*rests*: the step's horizontal motion and rotation are undone and horizontal
+velocity and body rates are zeroed (no sliding, no tipping over).  The
+attitude is not levelled on touchdown.  The vehicle leaves the ground as
+soon as the thrust exceeds the weight.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from pmrac_mav.jit import kernel
+
+G = 9.80665
+"""Standard gravity (m/s²), DESIGN §1."""
+
+# --- state layout --------------------------------------------------------------
+X_POS = 0
+X_VEL = 3
+X_Q = 6
+X_OMEGA = 10
+X_MOTOR = 13
+STATE_SIZE = 17
+RIGID_SIZE = 13
+"""The first 13 entries (pos, vel, q, omega) are the RK4-integrated rigid body."""
+
+# --- parameter layout -----------------------------------------------------------
+P_MASS = 0  # kg
+P_J = 1  # 9, inertia (kg m²), row-major 3x3, FRD
+P_JINV = 10  # 9, inverse inertia, row-major
+P_DFV = 19  # 9, linear drag D_fv (N s/m), body frame, row-major
+P_DTW = 28  # 9, rotational damping D_tw (N m s/rad), row-major
+P_WM = 37  # 12, moment map W_M (3x4, row-major): column i = [-y_i, x_i, s_i kappa]
+P_TMAX = 49  # N, per-rotor max thrust
+P_TAU_M = 50  # s, motor time constant
+P_GROUND_Z = 51  # m, NED z of the ground plane
+PARAM_SIZE = 52
+
+# --- work (scratch) layout ------------------------------------------------------
+W_K1 = 0  # 13, RK4 stage derivatives
+W_K2 = 13
+W_K3 = 26
+W_K4 = 39
+W_XS = 52  # 13, stage state
+W_TM_HALF = 65  # 4, motor thrust at t + dt/2
+W_TM_END = 69  # 4, motor thrust at t + dt
+W_IMPACT = 73  # downward speed (m/s) removed by the ground clamp in the last step (0 if none)
+W_IMPACT_MAX = 74  # running max of W_IMPACT, maintained and reset by the caller (Plant)
+W_RESTING = 75  # 1.0 if the vehicle rests on the ground after the last step
+W_X0 = 76  # 7, start-of-step horizontal position (2) and quaternion (4), spare (1)
+WORK_SIZE = 84
+
+CRASH_OK = 0
+CRASH_TOUCHDOWN = 1
+CRASH_TILT = 2
+CRASH_POSITION = 3
+CRASH_NONFINITE = 4
+CRASH_REASONS = (
+    "ok",
+    "hit the ground too fast",
+    "tilt beyond limit",
+    "position error beyond limit",
+    "non-finite state",
+)
+"""Text for each :func:`crash_check` return code (index = code)."""
+
+
+# --- Python-side helpers (not in the hot path) ----------------------------------
+def moment_map(vehicle) -> np.ndarray:
+    """W_M (3x4) from the rotor geometry, DESIGN §2: column i = [-y_i, x_i, s_i·kappa]."""
+    xy = vehicle.rotor_xy_m
+    s = vehicle.spins
+    return np.array([-xy[:, 1], xy[:, 0], s * vehicle.kappa_m], dtype=float)
+
+
+def plant_params(vehicle, ground_z_m: float = 0.0) -> np.ndarray:
+    """Flat parameter vector for the kernels (layout: the ``P_*`` constants).
+
+    Pure function of the vehicle; rebuild it (and copy it into the live array
+    in place, ``prm[:] = plant_params(...)``) to change mass or inertia in flight.
+    """
+    if vehicle.n_rotors != 4:
+        raise ValueError(f"the plant supports exactly 4 rotors, got {vehicle.n_rotors}")
+    if not math.isfinite(ground_z_m):
+        raise ValueError(f"ground_z_m must be finite, got {ground_z_m!r}")
+    J = vehicle.inertia
+    prm = np.zeros(PARAM_SIZE, dtype=float)
+    prm[P_MASS] = vehicle.mass_kg
+    prm[P_J:P_J + 9] = J.ravel()
+    prm[P_JINV:P_JINV + 9] = np.linalg.inv(J).ravel()
+    prm[P_DFV:P_DFV + 9] = vehicle.drag_lin.ravel()
+    prm[P_DTW:P_DTW + 9] = vehicle.drag_rot.ravel()
+    prm[P_WM:P_WM + 12] = moment_map(vehicle).ravel()
+    prm[P_TMAX] = vehicle.thrust_max_n
+    prm[P_TAU_M] = vehicle.motor_tau_s
+    prm[P_GROUND_Z] = ground_z_m
+    return prm
+
+
+def new_work() -> np.ndarray:
+    """A scratch array for :func:`rk4_step` (one per integrated vehicle)."""
+    return np.zeros(WORK_SIZE, dtype=float)
+
+
+def make_state(pos_ned_m=(0.0, 0.0, 0.0), vel_ned_m_s=(0.0, 0.0, 0.0), q_wxyz=(1.0, 0.0, 0.0, 0.0),
+               omega_frd_rad_s=(0.0, 0.0, 0.0), motor_thrust_n=(0.0, 0.0, 0.0, 0.0)) -> np.ndarray:
+    """A state vector from its parts (q is normalised)."""
+    x = np.zeros(STATE_SIZE, dtype=float)
+    x[X_POS:X_POS + 3] = pos_ned_m
+    x[X_VEL:X_VEL + 3] = vel_ned_m_s
+    q = np.asarray(q_wxyz, dtype=float)
+    x[X_Q:X_Q + 4] = q / np.linalg.norm(q)
+    x[X_OMEGA:X_OMEGA + 3] = omega_frd_rad_s
+    x[X_MOTOR:X_MOTOR + 4] = motor_thrust_n
+    return x
+
+
+def quat_from_yaw(yaw_rad: float) -> np.ndarray:
+    """Level attitude with heading ``yaw_rad`` (rotation about NED down)."""
+    return np.array([math.cos(0.5 * yaw_rad), 0.0, 0.0, math.sin(0.5 * yaw_rad)])
+
+
+def rotation_ned_frd(q_wxyz) -> np.ndarray:
+    """R_ned_frd (3x3) of a unit quaternion (Python/numpy helper for tests and tools)."""
+    w, x, y, z = np.asarray(q_wxyz, dtype=float) / np.linalg.norm(q_wxyz)
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+# --- kernels ----------------------------------------------------------------------
+@kernel
+def _deriv(s, so, tm, to, lam, wind, fext, text, prm, out, oo):
+    """Rigid-body derivative of s[so:so+13] with motor thrust tm[to:to+4] into out[oo:oo+13]."""
+    vx = s[so + 3]
+    vy = s[so + 4]
+    vz = s[so + 5]
+    qw = s[so + 6]
+    qx = s[so + 7]
+    qy = s[so + 8]
+    qz = s[so + 9]
+    p = s[so + 10]
+    q = s[so + 11]
+    r = s[so + 12]
+
+    # rotation from the normalised quaternion (stage quaternions drift slightly off unit)
+    inv = 1.0 / math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+    a = qw * inv
+    b = qx * inv
+    c = qy * inv
+    d = qz * inv
+    r00 = 1.0 - 2.0 * (c * c + d * d)
+    r01 = 2.0 * (b * c - a * d)
+    r02 = 2.0 * (b * d + a * c)
+    r10 = 2.0 * (b * c + a * d)
+    r11 = 1.0 - 2.0 * (b * b + d * d)
+    r12 = 2.0 * (c * d - a * b)
+    r20 = 2.0 * (b * d - a * c)
+    r21 = 2.0 * (c * d + a * b)
+    r22 = 1.0 - 2.0 * (b * b + c * c)
+
+    # applied thrust T_act,i = lam_i T_m,i
+    t0 = lam[0] * tm[to]
+    t1 = lam[1] * tm[to + 1]
+    t2 = lam[2] * tm[to + 2]
+    t3 = lam[3] * tm[to + 3]
+    tsum = t0 + t1 + t2 + t3
+
+    # drag on the air-relative velocity, in the body frame: D_fv Rᵀ (v - w)
+    ax = vx - wind[0]
+    ay = vy - wind[1]
+    az = vz - wind[2]
+    ub = r00 * ax + r10 * ay + r20 * az
+    vb = r01 * ax + r11 * ay + r21 * az
+    wb = r02 * ax + r12 * ay + r22 * az
+    dbx = prm[P_DFV] * ub + prm[P_DFV + 1] * vb + prm[P_DFV + 2] * wb
+    dby = prm[P_DFV + 3] * ub + prm[P_DFV + 4] * vb + prm[P_DFV + 5] * wb
+    dbz = prm[P_DFV + 6] * ub + prm[P_DFV + 7] * vb + prm[P_DFV + 8] * wb
+    # body force except gravity: -drag - tsum e3
+    fbx = -dbx
+    fby = -dby
+    fbz = -dbz - tsum
+    fn = r00 * fbx + r01 * fby + r02 * fbz + fext[0]
+    fe = r10 * fbx + r11 * fby + r12 * fbz + fext[1]
+    fd = r20 * fbx + r21 * fby + r22 * fbz + fext[2]
+    im = 1.0 / prm[P_MASS]
+
+    out[oo] = vx
+    out[oo + 1] = vy
+    out[oo + 2] = vz
+    out[oo + 3] = fn * im
+    out[oo + 4] = fe * im
+    out[oo + 5] = G + fd * im
+
+    # q_dot = ½ q ⊗ (0, w)
+    out[oo + 6] = -0.5 * (qx * p + qy * q + qz * r)
+    out[oo + 7] = 0.5 * (qw * p + qy * r - qz * q)
+    out[oo + 8] = 0.5 * (qw * q - qx * r + qz * p)
+    out[oo + 9] = 0.5 * (qw * r + qx * q - qy * p)
+
+    # J w_dot = -w × J w - D_tw w + W_M T_act + tau_ext
+    jx = prm[P_J] * p + prm[P_J + 1] * q + prm[P_J + 2] * r
+    jy = prm[P_J + 3] * p + prm[P_J + 4] * q + prm[P_J + 5] * r
+    jz = prm[P_J + 6] * p + prm[P_J + 7] * q + prm[P_J + 8] * r
+    mx = (prm[P_WM] * t0 + prm[P_WM + 1] * t1 + prm[P_WM + 2] * t2 + prm[P_WM + 3] * t3
+          - (q * jz - r * jy)
+          - (prm[P_DTW] * p + prm[P_DTW + 1] * q + prm[P_DTW + 2] * r) + text[0])
+    my = (prm[P_WM + 4] * t0 + prm[P_WM + 5] * t1 + prm[P_WM + 6] * t2 + prm[P_WM + 7] * t3
+          - (r * jx - p * jz)
+          - (prm[P_DTW + 3] * p + prm[P_DTW + 4] * q + prm[P_DTW + 5] * r) + text[1])
+    mz = (prm[P_WM + 8] * t0 + prm[P_WM + 9] * t1 + prm[P_WM + 10] * t2 + prm[P_WM + 11] * t3
+          - (p * jy - q * jx)
+          - (prm[P_DTW + 6] * p + prm[P_DTW + 7] * q + prm[P_DTW + 8] * r) + text[2])
+    out[oo + 10] = prm[P_JINV] * mx + prm[P_JINV + 1] * my + prm[P_JINV + 2] * mz
+    out[oo + 11] = prm[P_JINV + 3] * mx + prm[P_JINV + 4] * my + prm[P_JINV + 5] * mz
+    out[oo + 12] = prm[P_JINV + 6] * mx + prm[P_JINV + 7] * my + prm[P_JINV + 8] * mz
+
+
+@kernel
+def rk4_step(x, cmd_thrust_n, lam, wind_ned, force_ext_ned, torque_ext_frd, prm, dt, work):
+    """Advance ``x`` by one fixed RK4 step of ``dt`` seconds, in place.
+
+    ``cmd_thrust_n`` (4,) is the commanded per-rotor thrust (N), clipped to
+    ``[0, T_max]`` (NaN counts as 0) and held over the step; ``lam`` (4,) the
+    true rotor efficiencies; ``wind_ned`` (3,) the wind (m/s) held over the
+    step; ``force_ext_ned`` (3, N) and ``torque_ext_frd`` (3, N m) external
+    disturbances d_f, d_tau; ``work`` a :func:`new_work` scratch array.
+
+    Returns 1 if the vehicle touches the ground after the step, else 0
+    (see the module docstring for the ground model).
+    """
+    tmax = prm[P_TMAX]
+    tau = prm[P_TAU_M]
+    if tau > 0.0:
+        e_half = math.exp(-0.5 * dt / tau)
+    else:
+        e_half = 0.0
+    e_full = e_half * e_half
+    for i in range(4):
+        c = cmd_thrust_n[i]
+        if not (c >= 0.0):  # negative or NaN
+            c = 0.0
+        if c > tmax:
+            c = tmax
+        tm0 = x[X_MOTOR + i]
+        work[W_TM_HALF + i] = c + (tm0 - c) * e_half
+        work[W_TM_END + i] = c + (tm0 - c) * e_full
+
+    work[W_X0] = x[X_POS]
+    work[W_X0 + 1] = x[X_POS + 1]
+    for j in range(4):
+        work[W_X0 + 2 + j] = x[X_Q + j]
+
+    h2 = 0.5 * dt
+    # k1 at (x, T_m(t))
+    _deriv(x, 0, x, X_MOTOR, lam, wind_ned, force_ext_ned, torque_ext_frd, prm, work, W_K1)
+    for j in range(RIGID_SIZE):
+        work[W_XS + j] = x[j] + h2 * work[W_K1 + j]
+    _deriv(work, W_XS, work, W_TM_HALF, lam, wind_ned, force_ext_ned, torque_ext_frd, prm, work, W_K2)
+    for j in range(RIGID_SIZE):
+        work[W_XS + j] = x[j] + h2 * work[W_K2 + j]
+    _deriv(work, W_XS, work, W_TM_HALF, lam, wind_ned, force_ext_ned, torque_ext_frd, prm, work, W_K3)
+    for j in range(RIGID_SIZE):
+        work[W_XS + j] = x[j] + dt * work[W_K3 + j]
+    _deriv(work, W_XS, work, W_TM_END, lam, wind_ned, force_ext_ned, torque_ext_frd, prm, work, W_K4)
+    h6 = dt / 6.0
+    for j in range(RIGID_SIZE):
+        x[j] += h6 * (work[W_K1 + j] + 2.0 * (work[W_K2 + j] + work[W_K3 + j]) + work[W_K4 + j])
+    for i in range(4):
+        x[X_MOTOR + i] = work[W_TM_END + i]
+
+    # renormalise q
+    qn = math.sqrt(x[X_Q] * x[X_Q] + x[X_Q + 1] * x[X_Q + 1] + x[X_Q + 2] * x[X_Q + 2]
+                   + x[X_Q + 3] * x[X_Q + 3])
+    if qn > 0.0:
+        inv = 1.0 / qn
+        x[X_Q] *= inv
+        x[X_Q + 1] *= inv
+        x[X_Q + 2] *= inv
+        x[X_Q + 3] *= inv
+
+    # ground contact
+    work[W_IMPACT] = 0.0
+    work[W_RESTING] = 0.0
+    gz = prm[P_GROUND_Z]
+    if x[X_POS + 2] >= gz:
+        x[X_POS + 2] = gz
+        if x[X_VEL + 2] > 0.0:
+            work[W_IMPACT] = x[X_VEL + 2]
+            x[X_VEL + 2] = 0.0
+        # does the net force lift the vehicle? (vertical acceleration at the clamped state)
+        _deriv(x, 0, x, X_MOTOR, lam, wind_ned, force_ext_ned, torque_ext_frd, prm, work, W_XS)
+        if work[W_XS + 5] >= 0.0 and x[X_VEL + 2] >= 0.0:
+            work[W_RESTING] = 1.0
+            x[X_POS] = work[W_X0]
+            x[X_POS + 1] = work[W_X0 + 1]
+            for j in range(4):
+                x[X_Q + j] = work[W_X0 + 2 + j]
+            x[X_VEL] = 0.0
+            x[X_VEL + 1] = 0.0
+            x[X_OMEGA] = 0.0
+            x[X_OMEGA + 1] = 0.0
+            x[X_OMEGA + 2] = 0.0
+        return 1
+    return 0
+
+
+@kernel
+def specific_force_frd(x, lam, wind_ned, force_ext_ned, prm, resting, out3):
+    """Accelerometer specific force (m/s², FRD) at state ``x``: Rᵀ (v_dot - g e3).
+
+    Airborne it is the non-gravitational force over the mass,
+    ``(-D_fv Rᵀ (v - w) - Σ T_act e3 + Rᵀ f_ext) / m`` (hover: ``(0, 0, -g)``).
+    ``resting != 0`` (``work[W_RESTING]`` after a step): the ground holds the
+    vehicle still, so the reading is ``-g Rᵀ e3``.
+    """
+    qw = x[X_Q]
+    qx = x[X_Q + 1]
+    qy = x[X_Q + 2]
+    qz = x[X_Q + 3]
+    r00 = 1.0 - 2.0 * (qy * qy + qz * qz)
+    r01 = 2.0 * (qx * qy - qw * qz)
+    r02 = 2.0 * (qx * qz + qw * qy)
+    r10 = 2.0 * (qx * qy + qw * qz)
+    r11 = 1.0 - 2.0 * (qx * qx + qz * qz)
+    r12 = 2.0 * (qy * qz - qw * qx)
+    r20 = 2.0 * (qx * qz - qw * qy)
+    r21 = 2.0 * (qy * qz + qw * qx)
+    r22 = 1.0 - 2.0 * (qx * qx + qy * qy)
+    if resting != 0:
+        out3[0] = -G * r20
+        out3[1] = -G * r21
+        out3[2] = -G * r22
+        return
+    ax = x[X_VEL] - wind_ned[0]
+    ay = x[X_VEL + 1] - wind_ned[1]
+    az = x[X_VEL + 2] - wind_ned[2]
+    ub = r00 * ax + r10 * ay + r20 * az
+    vb = r01 * ax + r11 * ay + r21 * az
+    wb = r02 * ax + r12 * ay + r22 * az
+    tsum = (lam[0] * x[X_MOTOR] + lam[1] * x[X_MOTOR + 1] + lam[2] * x[X_MOTOR + 2]
+            + lam[3] * x[X_MOTOR + 3])
+    f0 = force_ext_ned[0]
+    f1 = force_ext_ned[1]
+    f2 = force_ext_ned[2]
+    im = 1.0 / prm[P_MASS]
+    out3[0] = im * (-(prm[P_DFV] * ub + prm[P_DFV + 1] * vb + prm[P_DFV + 2] * wb)
+                    + r00 * f0 + r10 * f1 + r20 * f2)
+    out3[1] = im * (-(prm[P_DFV + 3] * ub + prm[P_DFV + 4] * vb + prm[P_DFV + 5] * wb)
+                    + r01 * f0 + r11 * f1 + r21 * f2)
+    out3[2] = im * (-(prm[P_DFV + 6] * ub + prm[P_DFV + 7] * vb + prm[P_DFV + 8] * wb) - tsum
+                    + r02 * f0 + r12 * f1 + r22 * f2)
+
+
+@kernel
+def crash_check(x, prm, pos_ref_ned, max_tilt_rad, max_pos_err_m, max_touchdown_speed_m_s,
+                impact_speed_m_s):
+    """Crash code for state ``x`` (index into :data:`CRASH_REASONS`); never raises.
+
+    4 = non-finite state; 1 = the ground clamp removed a downward speed
+    ``impact_speed_m_s`` (``work[W_IMPACT]`` of the step, or its running max
+    ``work[W_IMPACT_MAX]``) above ``max_touchdown_speed_m_s``; 2 = tilt (angle
+    between body z and NED down) above ``max_tilt_rad``; 3 = distance to
+    ``pos_ref_ned`` above ``max_pos_err_m`` (pass ``inf`` to disable a limit).
+    """
+    for i in range(STATE_SIZE):
+        if not math.isfinite(x[i]):
+            return 4
+    if impact_speed_m_s > max_touchdown_speed_m_s:
+        return 1
+    qx = x[X_Q + 1]
+    qy = x[X_Q + 2]
+    cos_tilt = 1.0 - 2.0 * (qx * qx + qy * qy)  # R22 = (R e3) . e3
+    if cos_tilt > 1.0:
+        cos_tilt = 1.0
+    if cos_tilt < -1.0:
+        cos_tilt = -1.0
+    if math.acos(cos_tilt) > max_tilt_rad:
+        return 2
+    dx = x[X_POS] - pos_ref_ned[0]
+    dy = x[X_POS + 1] - pos_ref_ned[1]
+    dz = x[X_POS + 2] - pos_ref_ned[2]
+    if math.sqrt(dx * dx + dy * dy + dz * dz) > max_pos_err_m:
+        return 3
+    return 0
