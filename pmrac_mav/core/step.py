@@ -74,7 +74,7 @@ def outer_step(S, P, t, pos, vel, q, ref):
             S[S_N_PREV + j] = S[S_NACC + j] / S[S_NACC_T]
             S[S_NACC + j] = 0.0
         S[S_NACC_T] = 0.0
-    if arch == ARCH_HIERARCHICAL:
+    if arch == ARCH_HIERARCHICAL and _adapting(S, P):
         combine_hierarchical(S, P, int(P[P_PARAM]))
     if arch != ARCH_BASELINE:
         position_predictor(S, P, arch == ARCH_UNIFIED, vel[0], vel[1], vel[2], dt,
