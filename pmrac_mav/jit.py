@@ -24,12 +24,15 @@ JIT_ENABLED = os.environ.get("PMRAC_NO_JIT", "") not in ("1", "true", "yes")
 
 
 def _source_hash() -> str:
+    """Hash of every source file that holds compiled kernels (and of this file)."""
     root = Path(__file__).resolve().parent.parent
     h = hashlib.sha256()
     for pkg in ("pmrac_mav", "sitl"):
         for p in sorted((root / pkg).rglob("*.py")):
-            h.update(p.relative_to(root).as_posix().encode())
-            h.update(p.read_bytes())
+            data = p.read_bytes()
+            if b"@kernel" in data or p.name == "jit.py":
+                h.update(p.relative_to(root).as_posix().encode())
+                h.update(data)
     return h.hexdigest()[:16]
 
 

@@ -179,13 +179,29 @@ def entry_bounds(V_M: np.ndarray, lam_min: float, lam_max: float) -> tuple[np.nd
 
 
 def full_to_diagonal(V_M: np.ndarray) -> np.ndarray:
-    """Least-squares map (4×12) from a 12-parameter ``Λ_MM`` to the closest diagonal λ.
+    """Map (4×12) from a 12-parameter ``Λ_MM`` estimate to a diagonal λ for the allocator.
 
-    Used by the hierarchical allocation with the ``full`` parametrisation: the
-    allocator needs ``Λ̂`` in the form ``D + r vᵀ`` (27), which only a diagonal
-    attitude effectiveness gives, so the full estimate is projected onto it.
+    The hierarchical allocator needs ``Λ̂`` in the form ``D + r vᵀ`` (27),
+    which only a diagonal attitude effectiveness gives.  For the symmetric
+    quad-X basis the four distinct values (22) are read from the entries that
+    hover excites: the mean ``λ_MM1`` from the diagonal of ``Λ_MM`` (averaged)
+    and ``λ_MM2..4`` from its last column (the torque per unit collective
+    command), ``λ = B_Λ⁻¹ λ_MM``; the torque-from-torque cross entries, which
+    only sustained torque commands excite, are not used.  For any other basis
+    it is the least-squares fit over all 12 entries.
     """
     n = V_M.shape[0]
+    basis_sym = bool(np.allclose(np.abs(V_M), 0.5, atol=1e-9))
+    if basis_sym:
+        B_L = symmetric_map(V_M)
+        if _has_structure_21(V_M, B_L):
+            pick = np.zeros((4, 12))
+            for j in range(3):
+                pick[0, 4 * j + j] = 1.0 / 3.0       # λ_MM1: the diagonal
+            pick[1, 4 * 2 + 3] = 1.0                # λ_MM2 = Λ_MM[2, 3]
+            pick[2, 4 * 1 + 3] = 1.0                # λ_MM3 = Λ_MM[1, 3]
+            pick[3, 4 * 0 + 3] = 1.0                # λ_MM4 = Λ_MM[0, 3]
+            return np.linalg.inv(B_L) @ pick
     A = np.zeros((12, n))
     for i in range(n):
         e = np.zeros(n)
