@@ -121,6 +121,77 @@ def history_push(hist_t, hist_x, hist_head, t, x, accel3):
     hist_x[h, H_ACCEL + 2] = accel3[2]
 
 
+K_NONE = -(2 ** 62)
+"""``k_last`` sentinel: the channel has not produced a sample yet."""
+SAMPLES_PER_CALL = len(CHANNELS)
+"""At most one noise row per channel is drawn by one :func:`sensor_latest` call."""
+
+
+@kernel
+def _history_row_at(hist_t, t):
+    """Index of the newest history entry at or before ``t`` (the oldest if none is; -1 if empty)."""
+    best = -1
+    best_t = -math.inf
+    oldest = -1
+    oldest_t = math.inf
+    for i in range(hist_t.shape[0]):
+        ti = hist_t[i]
+        if math.isnan(ti):
+            continue
+        if ti <= t + 1e-9 and ti > best_t:
+            best = i
+            best_t = ti
+        if ti < oldest_t:
+            oldest = i
+            oldest_t = ti
+    return best if best >= 0 else oldest
+
+
+@kernel
+def sensor_latest(t, period, delay, k_last, enabled, hist_t, hist_x, hist_head, noise, noise_idx, bias12,
+                  held13, held_accel, scratch):
+    """The measurement visible at ``t`` into ``held13``/``held_accel`` (rate hold and delay).
+
+    Channel c samples the truth at ``k·period_c`` and shows it ``delay_c``
+    later; each new sample draws one noise row.  The caller guarantees
+    ``SAMPLES_PER_CALL`` unused noise rows (see :meth:`SensorModel.ensure_noise`).
+    Returns -1 if the history is empty, else 0.
+    """
+    if not enabled:
+        h = hist_head[0]
+        if math.isnan(hist_t[h]):
+            return -1
+        for j in range(MEAS_SIZE):
+            held13[j] = hist_x[h, j]
+        for j in range(3):
+            held_accel[j] = hist_x[h, H_ACCEL + j]
+        return 0
+    for c in range(4):
+        k = math.floor((t - delay[c]) / period[c] + 1e-9)
+        if k_last[c] != K_NONE and k <= k_last[c]:
+            continue
+        r = _history_row_at(hist_t, k * period[c])
+        if r < 0:
+            return -1
+        i = noise_idx[0]
+        sense(hist_x[r], noise[i], bias12, scratch)
+        noise_idx[0] = i + 1
+        if c == 0:
+            lo, hi = M_POS, M_POS + 3
+        elif c == 1:
+            lo, hi = M_VEL, M_VEL + 3
+        elif c == 2:
+            lo, hi = M_Q, M_Q + 4
+        else:
+            lo, hi = M_OMEGA, M_OMEGA + 3
+            for j in range(3):
+                held_accel[j] = hist_x[r, H_ACCEL + j]
+        for j in range(lo, hi):
+            held13[j] = scratch[j]
+        k_last[c] = k
+    return 0
+
+
 class SensorModel:
     """Noise, bias, rate and delay of the four sensor channels (see module docstring).
 
@@ -156,7 +227,7 @@ class SensorModel:
         self.hist_head = np.zeros(1, dtype=np.int64)
         self._held = np.zeros(MEAS_SIZE)
         self._held_accel = np.zeros(3)
-        self._k_last = [None] * len(CHANNELS)
+        self.k_last = np.full(len(CHANNELS), K_NONE, dtype=np.int64)
         self._scratch = np.zeros(MEAS_SIZE)
         self.reset()
 
@@ -196,44 +267,32 @@ class SensorModel:
         self._held[:] = 0.0
         self._held[M_Q] = 1.0
         self._held_accel[:] = 0.0
-        self._k_last = [None] * len(CHANNELS)
+        self.k_last[:] = K_NONE
 
     def push(self, t_s: float, x_true, accel_frd=(0.0, 0.0, 0.0)) -> None:
         """Record the truth at time ``t_s`` (call once per physics step, times increasing)."""
         history_push(self.hist_t, self.hist_x, self.hist_head, float(t_s),
                      np.ascontiguousarray(x_true, dtype=float), np.asarray(accel_frd, dtype=float))
 
-    def _row_at(self, t_s: float) -> np.ndarray:
-        """History row of the newest entry at or before ``t_s`` (the oldest if none is)."""
-        ht = self.hist_t
-        cand = np.where(ht <= t_s + 1e-9, ht, -np.inf)
-        i = int(np.argmax(cand))
-        if cand[i] == -np.inf:
-            if np.all(np.isnan(ht)):
-                raise RuntimeError("sensor history is empty: push() the truth before sampling")
-            i = int(np.nanargmin(ht))
-        return self.hist_x[i]
+    def ensure_noise(self) -> None:
+        """Draw a new noise block if fewer than ``SAMPLES_PER_CALL`` rows are left.
+
+        Called before every :func:`sensor_latest`, by :meth:`latest` and by the
+        compiled in-process runner alike, so both consume the same stream.
+        """
+        if self.noise.shape[0] - int(self.noise_idx[0]) < SAMPLES_PER_CALL:
+            self.noise = self.rng.standard_normal((self.block, NOISE_SIZE)) * self.sigma12
+            self.noise_idx[0] = 0
 
     def latest(self, t_s: float) -> tuple[np.ndarray, np.ndarray]:
         """(measurement (13,), specific force (3,)) visible at ``t_s``, from the history."""
-        if not self.enabled:
-            h = int(self.hist_head[0])
-            if np.isnan(self.hist_t[h]):
-                raise RuntimeError("sensor history is empty: push() the truth before sampling")
-            row = self.hist_x[h]
-            return row[:MEAS_SIZE].copy(), row[H_ACCEL:H_ACCEL + 3].copy()
-        for c in range(len(CHANNELS)):
-            k = math.floor((t_s - self.delay_s[c]) / self.period_s[c] + 1e-9)
-            last = self._k_last[c]
-            if last is not None and k <= last:
-                continue
-            row = self._row_at(k * self.period_s[c])
-            sense(row, self.next_noise(), self.bias12, self._scratch)
-            sl = _MEAS_SLICES[c]
-            self._held[sl] = self._scratch[sl]
-            if c == _RATES:
-                self._held_accel[:] = row[H_ACCEL:H_ACCEL + 3]
-            self._k_last[c] = k
+        if self.enabled:
+            self.ensure_noise()
+        code = sensor_latest(float(t_s), self.period_s, self.delay_s, self.k_last, self.enabled,
+                             self.hist_t, self.hist_x, self.hist_head, self.noise, self.noise_idx,
+                             self.bias12, self._held, self._held_accel, self._scratch)
+        if code < 0:
+            raise RuntimeError("sensor history is empty: push() the truth before sampling")
         return self._held.copy(), self._held_accel.copy()
 
     def sample(self, x_true, t_s: float, accel_frd=(0.0, 0.0, 0.0)) -> np.ndarray:

@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from ..core import layout as L
+from ..jit import kernel
 
 
 def _cols(prefix, names):
@@ -44,12 +45,30 @@ COLUMN_NAMES = tuple(c for c, _ in LOG_COLUMNS)
 IDX = {c: i for i, c in enumerate(COLUMN_NAMES)}
 
 
-def _euler(q):
-    w, x, y, z = q
-    roll = math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
-    pitch = math.asin(max(-1.0, min(1.0, 2.0 * (w * y - z * x))))
-    yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
-    return roll, pitch, yaw
+@kernel
+def log_row(r, t, x, lam, S, ref_pos, wind_ned):
+    """Fill one log row (layout :data:`LOG_COLUMNS`) from the plant state ``x`` and controller ``S``."""
+    r[0] = t
+    for j in range(3):
+        r[1 + j] = x[j]
+        r[4 + j] = ref_pos[j]
+        r[7 + j] = x[3 + j]
+    w, qx, qy, qz = x[6], x[7], x[8], x[9]
+    r[10] = math.atan2(2.0 * (w * qx + qy * qz), 1.0 - 2.0 * (qx * qx + qy * qy))
+    r[11] = math.asin(max(-1.0, min(1.0, 2.0 * (w * qy - qz * qx))))
+    r[12] = math.atan2(2.0 * (w * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
+    for i in range(4):
+        r[13 + i] = S[L.S_U + i]
+        r[17 + i] = lam[i] * x[13 + i]
+        r[21 + i] = lam[i]
+        r[25 + i] = S[L.S_LAM_HAT + i]
+    for j in range(3):
+        r[29 + j] = S[L.S_TH_D_POS + j]
+        r[32 + j] = S[L.S_TH_D_ATT + j]
+        r[35 + j] = S[L.S_E_POS + j]
+        r[38 + j] = S[L.S_E_ATT + j]
+        r[41 + j] = wind_ned[j]
+    r[44] = S[L.S_SATURATED]
 
 
 class FlightLog:
@@ -79,25 +98,9 @@ class FlightLog:
         return self.col("t_s")
 
     def record(self, i: int, t: float, plant, ctrl, ref_pos, wind_ned) -> None:
-        """Fill row ``i`` from the plant truth and the controller state (no allocation of note)."""
-        x = plant.x
-        S = ctrl.S
-        r = self.data[i]
-        r[0] = t
-        r[1:4] = x[0:3]
-        r[4:7] = ref_pos
-        r[7:10] = x[3:6]
-        r[10:13] = _euler(x[6:10])
-        r[13:17] = S[L.S_U:L.S_U + 4]
-        r[17:21] = plant.lam * x[13:17]
-        r[21:25] = plant.lam
-        r[25:29] = S[L.S_LAM_HAT:L.S_LAM_HAT + 4]
-        r[29:32] = S[L.S_TH_D_POS:L.S_TH_D_POS + 3]
-        r[32:35] = S[L.S_TH_D_ATT:L.S_TH_D_ATT + 3]
-        r[35:38] = S[L.S_E_POS:L.S_E_POS + 3]
-        r[38:41] = S[L.S_E_ATT:L.S_E_ATT + 3]
-        r[41:44] = wind_ned
-        r[44] = S[L.S_SATURATED]
+        """Fill row ``i`` from the plant truth and the controller state."""
+        log_row(self.data[i], float(t), plant.x, plant.lam, ctrl.S, np.asarray(ref_pos, dtype=float),
+                wind_ned)
 
     def truncate(self, n: int) -> None:
         self.data = self.data[:n]

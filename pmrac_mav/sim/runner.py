@@ -7,8 +7,19 @@ at ``outer_hz`` on the position/velocity outputs; events are applied on the
 scenario timeline.  Between ticks the last thrust command is held (zero-order
 hold), exactly as an autopilot holds the last actuator set point.
 
-The truth is logged at the outer rate; metrics (INTERFACES §5) come from the
-true position against the reference.
+One control tick, in order (the same order the MAVLink SITL in lockstep uses):
+
+1. apply the timeline's events due at ``t`` (Python, between compiled chunks);
+2. sample the sensors visible at ``t`` (rate hold, delay, noise);
+3. outer tick: reference at ``t``, position loop, crash check, log row;
+4. inner loop (attitude, rate, allocation);
+5. advance the plant ``n_inner`` physics steps holding the thrusts.
+
+Steps 2–5 run inside one compiled kernel (:func:`closed_loop`) over every
+event-free stretch of ticks; it calls the same kernels as the step-by-step
+objects (``Plant``, ``SensorModel``, ``Controller``), so there is one source
+of the math.  The truth is logged at the outer rate; metrics (INTERFACES §5)
+come from the true position against the reference.
 """
 
 from __future__ import annotations
@@ -23,10 +34,19 @@ from ..config.controller import ControllerConfig, load_controller_config
 from ..config.scenario import ScenarioConfig
 from ..controller import Controller
 from ..core import layout as L
-from .log import LOG_COLUMNS, FlightLog
+from ..core.step import inner_step, outer_step
+from ..jit import kernel
+from ..model.trajectory import REF_SIZE, reference_at
+from .log import LOG_COLUMNS, FlightLog, log_row
 from .metrics import flight_metrics
+from sitl.dynamics import CRASH_REASONS, P_GROUND_Z, W_IMPACT_MAX, W_RESTING, X_POS, crash_check
+from sitl.plant import Plant, advance
+from sitl.sensors import SAMPLES_PER_CALL, sensor_latest
+from sitl.timeline import TimelinePlayer
 
-DEFAULT_LOG_EVERY_OUTER = 1
+LOOP_DONE = 0
+LOOP_REFILL = 1
+LOOP_CRASH = 2
 
 
 @dataclass
@@ -47,77 +67,150 @@ def hover_thrust_n(vehicle) -> float:
     return vehicle.mass_kg * 9.80665 / vehicle.n_rotors
 
 
+@kernel
+def closed_loop(k, k_end, n_ticks, n_inner, outer_every, dt_phys,
+                x, prm, work, lam, lam_target, lam_rate, force_ext, torque_ext, accel3,
+                wind_state, wind_prm, wind_noise, wind_idx, wind_ned, hist_t, hist_x, hist_head,
+                s_period, s_delay, s_k_last, s_enabled, s_noise, s_idx, s_bias, meas, meas_acc, scratch,
+                S, P, mix, q, w, pos, vel, ref, traj_kind, traj_prm,
+                max_tilt, max_pos_err, max_touch, log, log_i, counters, out):
+    """Ticks ``k .. k_end-1`` of the closed loop (steps 2–5 of the module docstring).
+
+    Returns ``LOOP_DONE``, ``LOOP_REFILL`` (a noise block ran low: the caller
+    draws a new one and calls again from ``out[0]``), or ``LOOP_CRASH`` (crash
+    code in ``out[1]``).  ``counters`` = [saturated airborne ticks, airborne ticks].
+    """
+    dt_inner = n_inner * dt_phys
+    while k < k_end:
+        if s_enabled and s_noise.shape[0] - s_idx[0] < SAMPLES_PER_CALL:
+            out[0] = k
+            return LOOP_REFILL
+        if k < n_ticks and wind_noise.shape[0] - wind_idx[0] < n_inner:
+            out[0] = k
+            return LOOP_REFILL
+        t = k * dt_inner
+        sensor_latest(t, s_period, s_delay, s_k_last, s_enabled, hist_t, hist_x, hist_head, s_noise, s_idx,
+                      s_bias, meas, meas_acc, scratch)
+        for j in range(3):
+            pos[j] = meas[j]
+            vel[j] = meas[3 + j]
+            w[j] = meas[10 + j]
+        for j in range(4):
+            q[j] = meas[6 + j]
+        S[L.S_LANDED] = work[W_RESTING]
+        if k % outer_every == 0:
+            reference_at(traj_kind, traj_prm, t, ref)
+            outer_step(S, P, t, pos, vel, q, ref)
+            code = crash_check(x, prm, ref, max_tilt, max_pos_err, max_touch, work[W_IMPACT_MAX])
+            work[W_IMPACT_MAX] = 0.0
+            log_row(log[log_i[0]], t, x, lam, S, ref, wind_ned)
+            log_i[0] += 1
+            if code != 0:
+                out[0] = k
+                out[1] = code
+                return LOOP_CRASH
+        inner_step(S, P, t, q, w, mix)
+        if work[W_RESTING] < 0.5:
+            counters[1] += 1
+            if S[L.S_SATURATED] > 0.5:
+                counters[0] += 1
+        if k < n_ticks:
+            advance(x, S[L.S_U:L.S_U + 4], lam, lam_target, lam_rate, wind_state, wind_prm, wind_noise,
+                    wind_idx[0], wind_ned, force_ext, torque_ext, prm, work, k * n_inner, dt_phys, n_inner,
+                    hist_t, hist_x, hist_head, accel3)
+            wind_idx[0] += n_inner
+        k += 1
+    out[0] = k
+    return LOOP_DONE
+
+
+def _event_tick(t_s: float, dt_inner: float) -> int:
+    """First tick at which the timeline applies an event at ``t_s``."""
+    return max(0, math.ceil((t_s - 1e-9) / dt_inner - 1e-9))
+
+
 def simulate(scenario: ScenarioConfig, architecture: str = "baseline",
              controller_config: ControllerConfig | None = None, *,
              duration_s: float | None = None) -> SimResult:
     """Fly ``scenario`` with the given controller architecture; never raises on a crash."""
-    from sitl.plant import Plant
-    from sitl.timeline import TimelinePlayer
 
     if controller_config is None:
         controller_config = load_controller_config(scenario.controller_path)
     vehicle = scenario.vehicle
     duration = scenario.duration_s if duration_s is None else float(duration_s)
+    if not (math.isfinite(duration) and duration > 0.0):
+        raise ValueError(f"duration must be > 0 s, got {duration_s!r}")
     ini = scenario.initial
     yaw0 = math.radians(ini.yaw_deg)
     plant = Plant(vehicle, physics_rate_hz=scenario.physics_rate_hz, sensors=scenario.sensors,
                   seed=scenario.seed, initial_pos_ned=ini.position_ned_m, initial_yaw_rad=yaw0)
-    if not ini.on_ground:
-        plant.reset(ini.position_ned_m, yaw0, vel_ned_m_s=ini.velocity_ned_m_s,
-                    motor_thrust_n=np.full(4, hover_thrust_n(vehicle)))
     ctrl = Controller(vehicle, controller_config, architecture)
     if not ini.on_ground:
         # an airborne start: the controller takes over a vehicle already in hover
-        ctrl.S[L.S_U:L.S_U + 4] = hover_thrust_n(vehicle)
-        ctrl.S[L.S_SLAG:L.S_SLAG + 4] = hover_thrust_n(vehicle)
-    traj = scenario.trajectory()
+        hover = np.full(4, hover_thrust_n(vehicle))
+        plant.reset(ini.position_ned_m, yaw0, vel_ned_m_s=ini.velocity_ned_m_s, motor_thrust_n=hover)
+        ctrl.S[L.S_U:L.S_U + 4] = hover
+        ctrl.S[L.S_SLAG:L.S_SLAG + 4] = hover
+    traj_kind, traj_prm = scenario.trajectory_params()
     timeline = TimelinePlayer(scenario.events, vehicle)
 
-    n_inner = scenario.inner_decimation          # physics steps per inner tick
+    n_inner = scenario.inner_decimation                 # physics steps per inner tick
     outer_every = scenario.outer_decimation // n_inner  # inner ticks per outer tick
     dt_inner = n_inner * plant.dt_s
     n_ticks = int(round(duration / dt_inner))
-    n_log = n_ticks // outer_every + 1
-    log = FlightLog.allocate(n_log, meta={
+    log = FlightLog.allocate(n_ticks // outer_every + 1, meta={
         "scenario": scenario.name, "controller": architecture, "seed": scenario.seed,
         "vehicle": vehicle.name, "physics_rate_hz": scenario.physics_rate_hz,
         "inner_hz": 1.0 / dt_inner, "outer_hz": 1.0 / (dt_inner * outer_every),
     })
     crash = scenario.crash
-    max_tilt = math.radians(crash.max_tilt_deg)
-    ref = np.zeros(10)
-    sat_ticks = 0
-    airborne_ticks = 0
-    u = ctrl.S[L.S_U:L.S_U + 4]     # view: the command the controller holds
+    sens, wind = plant.sensors, plant.wind
+    bufs = dict(mix=np.zeros((4, 4)), q=np.zeros(4), w=np.zeros(3), pos=np.zeros(3), vel=np.zeros(3),
+                ref=np.zeros(REF_SIZE), meas=np.zeros(13), meas_acc=np.zeros(3), scratch=np.zeros(13))
+    log_i = np.zeros(1, dtype=np.int64)
+    counters = np.zeros(2, dtype=np.int64)
+    out = np.zeros(2, dtype=np.int64)
+    event_ticks = [_event_tick(e.t_s, dt_inner) for e in timeline.events]
     t0 = time.perf_counter()
-    k_log = 0
-    for k in range(n_ticks + 1):
-        t = k * dt_inner
-        timeline.apply(plant, t)
-        m = plant.measure()
-        ctrl.set_landed(plant.resting)
-        if k % outer_every == 0:
-            p, v, a, yaw = traj.at(t)
-            ctrl.set_reference(p, v, a, yaw)
-            ctrl.update_outer(t, m.pos_ned_m, m.vel_ned_m_s, m.q_wxyz)
-            ref[0:3] = p
-            reason = plant.check_crash(p, max_tilt_rad=max_tilt, max_pos_err_m=crash.max_pos_err_m,
-                                       max_touchdown_speed_m_s=crash.max_touchdown_speed_m_s)
-            log.record(k_log, t, plant, ctrl, p, plant.wind.wind_ned)
-            k_log += 1
-            if reason is not None:
+    k = 0
+    crash_code = 0
+    while k <= n_ticks:
+        timeline.apply(plant, k * dt_inner)
+        ramping = k * dt_inner <= timeline._ramp_until + 1e-9
+        nxt = [et for et in event_ticks if et > k]
+        k_end = min(n_ticks + 1, k + 1 if ramping else (min(nxt) if nxt else n_ticks + 1))
+        while True:
+            if sens.enabled:
+                sens.ensure_noise()
+            wind.ensure_noise(n_inner)
+            status = closed_loop(
+                k, k_end, n_ticks, n_inner, outer_every, plant.dt_s,
+                plant.x, plant.prm, plant.work, plant.lam, plant.lam_target, plant.lam_rate,
+                plant.force_ext_ned, plant.torque_ext_frd, plant.accel_frd,
+                wind.state, wind.prm, wind.noise, wind.noise_idx, wind.wind_ned,
+                sens.hist_t, sens.hist_x, sens.hist_head,
+                sens.period_s, sens.delay_s, sens.k_last, sens.enabled, sens.noise, sens.noise_idx,
+                sens.bias12, bufs["meas"], bufs["meas_acc"], bufs["scratch"],
+                ctrl.S, ctrl.P, bufs["mix"], bufs["q"], bufs["w"], bufs["pos"], bufs["vel"], bufs["ref"],
+                traj_kind, traj_prm, math.radians(crash.max_tilt_deg), crash.max_pos_err_m,
+                crash.max_touchdown_speed_m_s, log.data, log_i, counters, out)
+            k = int(out[0])
+            plant.step_count = min(k, n_ticks) * n_inner
+            if status != LOOP_REFILL:
                 break
-        ctrl.update_inner(t, m.q_wxyz, m.omega_frd_rad_s)
-        if not plant.resting:
-            airborne_ticks += 1
-            sat_ticks += int(ctrl.S[L.S_SATURATED] > 0.5)
-        if k < n_ticks:
-            plant.step(u, n_inner)
+        if status == LOOP_CRASH:
+            crash_code = int(out[1])
+            break
     wall = time.perf_counter() - t0
-    log.truncate(k_log)
+    plant.cmd[:] = ctrl.S[L.S_U:L.S_U + 4]
+    plant.contact = 1 if plant.x[X_POS + 2] >= plant.prm[P_GROUND_Z] - 1e-9 else 0
+    if crash_code:
+        plant.crashed = True
+        plant.crash_reason = CRASH_REASONS[crash_code]
+    log.truncate(int(log_i[0]))
     metrics = flight_metrics(log, timeline.first_event_s, timeline.last_event_s,
                              adaptive=ctrl.adaptive)
-    metrics["motor_saturation_frac"] = sat_ticks / airborne_ticks if airborne_ticks else 0.0
+    metrics["motor_saturation_frac"] = float(counters[0] / counters[1]) if counters[1] else 0.0
     return SimResult(scenario=scenario, architecture=architecture, log=log, metrics=metrics,
                      crashed=plant.crashed, crash_reason=plant.crash_reason, wall_s=wall,
                      events_applied=list(timeline.applied))
@@ -138,4 +231,4 @@ def result_json(res: SimResult) -> dict:
     return out
 
 
-__all__ = ["simulate", "SimResult", "result_json", "LOG_COLUMNS"]
+__all__ = ["simulate", "SimResult", "result_json", "closed_loop", "LOG_COLUMNS"]
