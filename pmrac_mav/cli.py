@@ -71,6 +71,7 @@ def _summary(j: dict) -> str:
         ("motor saturation", f"{100 * j['motor_saturation_frac']:.1f} % of airborne inner steps"),
         ("true efficiency, final", _fmt(j["lambda_true_final"])),
         ("estimated diag(Λ̂), final", _fmt(j["lambda_hat_final"])),
+        ("max |λ̂ - λ| from 5 s after the last event", _fmt(j["lambda_err_max_after_5s"])),
         ("θ̂_d,pos final (N, NED)", _fmt(j["theta_d_pos_hat_final_n"])),
     ]
     w = max(len(k) for k, _ in rows)
@@ -135,7 +136,7 @@ def compare_table(out: dict) -> str:
             else:
                 row.append(f"{v / b:.2f}")
         rows.append(row)
-    for m in ("lambda_true_final", "lambda_hat_final", "theta_d_pos_hat_final_n"):
+    for m in ("lambda_true_final", "lambda_hat_final", "lambda_err_max_after_5s", "theta_d_pos_hat_final_n"):
         rows.append([m] + [_fmt(out[a][m]) for a in archs] + ["" for a in archs if a != "baseline"])
     widths = [max(len(str(r[i])) for r in [head] + rows) for i in range(len(head))]
     lines = ["  ".join(str(c).ljust(w) for c, w in zip(head, widths))]
@@ -157,7 +158,8 @@ def compare_markdown(name: str, out: dict) -> str:
         lines.append(
             f"| {name} | {arch} | {_fmt(j['post_event_peak_m'])}{ratio('post_event_peak_m')} "
             f"| {_fmt(j['pos_err_rms_m'])}{ratio('pos_err_rms_m')} | {_fmt(j['settle_s'])} "
-            f"| {_fmt(j['lambda_hat_final'])} | {_fmt(j['theta_d_pos_hat_final_n'])} "
+            f"| {_fmt(j['lambda_hat_final'])} | {_fmt(j['lambda_err_max_after_5s'])} "
+            f"| {_fmt(j['theta_d_pos_hat_final_n'])} "
             f"| {100 * j['motor_saturation_frac']:.1f} % | {_fmt(j['crashed'])} |")
     return "\n".join(lines)
 

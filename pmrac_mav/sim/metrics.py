@@ -5,6 +5,8 @@ from __future__ import annotations
 import numpy as np
 
 SETTLE_BAND_M = 0.1
+LAMBDA_SETTLE_WINDOW_S = 5.0
+ROTORS = ("1", "2", "3", "4")
 
 
 def _position_error(log) -> np.ndarray:
@@ -17,7 +19,9 @@ def flight_metrics(log, first_event_s: float | None, last_event_s: float | None,
 
     ``post_event_peak_m`` is the largest error after the first event (null if
     there is none); ``settle_s`` the time after the last event (or after t = 0
-    if there are no events) until the error stays under 0.1 m (null if never).
+    if there are no events) until the error stays under 0.1 m (null if never);
+    ``lambda_err_max_after_5s`` (adaptive only) the largest ``|λ̂_i - λ_i|`` per
+    rotor from 5 s after the last event to the end.
     """
     t = log.t
     err = _position_error(log)
@@ -26,7 +30,8 @@ def flight_metrics(log, first_event_s: float | None, last_event_s: float | None,
     if len(t) == 0:
         return {"pos_err_peak_m": None, "pos_err_rms_m": None, "pos_err_peak_ned_m": None,
                 "post_event_peak_m": None, "settle_s": None, "lambda_true_final": None,
-                "lambda_hat_final": None, "theta_d_pos_hat_final_n": None}
+                "lambda_hat_final": None, "theta_d_pos_hat_final_n": None,
+                "lambda_err_max_after_5s": None}
     out["pos_err_peak_m"] = float(norm.max())
     out["pos_err_rms_m"] = float(np.sqrt(np.mean(norm ** 2)))
     out["pos_err_peak_ned_m"] = np.abs(err).max(axis=0).tolist()
@@ -40,6 +45,12 @@ def flight_metrics(log, first_event_s: float | None, last_event_s: float | None,
     out["lambda_hat_final"] = (log.cols("lambda_hat", ("1", "2", "3", "4"))[-1].tolist()
                                if adaptive else None)
     out["theta_d_pos_hat_final_n"] = log.cols("theta_d_pos")[-1].tolist() if adaptive else None
+    out["lambda_err_max_after_5s"] = None
+    if adaptive and last_event_s is not None:
+        m = t >= last_event_s + LAMBDA_SETTLE_WINDOW_S
+        if np.any(m):
+            err_l = np.abs(log.cols("lambda_hat", ROTORS) - log.cols("lambda_true", ROTORS))[m]
+            out["lambda_err_max_after_5s"] = err_l.max(axis=0).tolist()
     return out
 
 
