@@ -139,6 +139,23 @@ def bench_closed_loop(scenario: str = DEFAULT_SCENARIO, reps: int = DEFAULT_REPS
             "simulated_s": sc.duration_s, "rtf_median": float(np.median(rtf)), "rtf_all": rtf}
 
 
+def bench_startup(reps: int = 3) -> dict:
+    """Wall time of a fresh process that flies 0.1 s (kernels loaded from the on-disk cache)."""
+    import subprocess
+    import sys
+
+    here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    scenario = os.path.join(here, "configs", "scenarios", "hover.toml")
+    cmd = [sys.executable, "-m", "pmrac_mav.cli", "sim", scenario, "--duration", "0.1", "--json"]
+    subprocess.run(cmd, check=True, capture_output=True, timeout=600)  # make sure the cache is warm
+    walls = []
+    for _ in range(reps):
+        a = time.perf_counter()
+        subprocess.run(cmd, check=True, capture_output=True, timeout=600)
+        walls.append(time.perf_counter() - a)
+    return {"warm_start_s": float(np.median(walls))}
+
+
 def bench_rotorpy(sim_s: float = ROTORPY_SIM_S) -> dict | None:
     """The same hover in RotorPy (its SE3 controller, PX4 SIH quad-X preset) at 1 kHz, if installed."""
     try:
@@ -176,6 +193,7 @@ def run_bench(reps: int = DEFAULT_REPS, calls: int = DEFAULT_CALLS, scenario: st
         "controller": bench_controller(calls),
         "plant": bench_plant(calls),
         "closed_loop": bench_closed_loop(scenario, reps),
+        "startup": bench_startup(),
     }
     res["rotorpy"] = bench_rotorpy() if rotorpy else None
     if res["rotorpy"]:
@@ -223,6 +241,7 @@ def format_table(res: dict) -> str:
     c = res["closed_loop"]
     lines.append(f"in-process closed loop, {c['scenario']} ({c['simulated_s']:.0f} s, "
                  f"{c['physics_rate_hz']:.0f} Hz physics): {c['rtf_median']:.0f}x real time")
+    lines.append(f"process start to first flight (warm kernel cache): {res['startup']['warm_start_s']:.2f} s")
     if res.get("rotorpy"):
         r = res["rotorpy"]
         lines.append(f"RotorPy hover at 1 kHz (SE3 controller): {r['rtf']:.2f}x real time; "

@@ -245,3 +245,45 @@ def test_adaptation_frozen_on_ground_and_disarmed(vehicle):
     thrust, cmd = ctrl.update_inner(t + 0.002, [1, 0, 0, 0], [0.0, 0.0, 0.0])
     np.testing.assert_array_equal(thrust, 0.0)
     np.testing.assert_array_equal(ctrl.estimates().theta_d_pos_n, 0.0)
+
+
+# ------------------------------------------------- optional robust modifications
+def test_dead_zone_freezes_small_errors(vehicle):
+    from pmrac_mav.config.controller import SubsystemAdaptation
+
+    base = AdaptiveConfig().position
+    dz = SubsystemAdaptation(**{**base.__dict__, "dead_zone": 0.5})
+    cfg = ControllerConfig(adaptive=AdaptiveConfig(position=dz))
+    ctrl = Controller(vehicle, cfg, "hierarchical")
+    S, P = ctrl.S, ctrl.P
+    S[L.S_TH_D_POS] = 0.3
+    S[L.S_V_HAT:L.S_V_HAT + 3] = 0.0
+    # |e| well inside the dead zone: nothing learned
+    position_predictor(S, P, False, 0.01, 0.0, 0.0, 1e-6, True)
+    assert S[L.S_TH_D_POS] == 0.3
+    # outside it: learning resumes
+    S[L.S_V_HAT:L.S_V_HAT + 3] = 0.0
+    position_predictor(S, P, False, 2.0, 0.0, 0.0, 1e-6, True)
+    assert S[L.S_TH_D_POS] > 0.3
+
+
+@pytest.mark.parametrize("mod", ["sigma_mod", "e_mod"])
+def test_leakage_pulls_estimates_toward_zero(vehicle, mod):
+    ctrl = Controller(vehicle, _config(**{mod: 5.0}), "hierarchical")
+    S, P = ctrl.S, ctrl.P
+    S[L.S_TH_D_POS:L.S_TH_D_POS + 3] = [1.0, -0.5, 0.2]
+    before = np.linalg.norm(S[L.S_TH_D_POS:L.S_TH_D_POS + 3])
+    # a zero-mean error that gives no net gradient: the leakage term alone acts
+    for k in range(200):
+        y = 0.05 if k % 2 == 0 else -0.05
+        update_theta(S, L.S_TH_D_POS, y, -y, y, P, L.P_G_D_POS, 8.0, 1.0, 1e-4)
+    after = np.linalg.norm(S[L.S_TH_D_POS:L.S_TH_D_POS + 3])
+    assert after < before * 0.95
+    # off by default: the same sequence leaves the estimate where it was (up to the zero-mean wiggle)
+    ctrl2 = Controller(vehicle, _config(), "hierarchical")
+    S2 = ctrl2.S
+    S2[L.S_TH_D_POS:L.S_TH_D_POS + 3] = [1.0, -0.5, 0.2]
+    for k in range(200):
+        y = 0.05 if k % 2 == 0 else -0.05
+        update_theta(S2, L.S_TH_D_POS, y, -y, y, ctrl2.P, L.P_G_D_POS, 8.0, 1.0, 1e-4)
+    assert np.linalg.norm(S2[L.S_TH_D_POS:L.S_TH_D_POS + 3]) == pytest.approx(before, abs=1e-3)

@@ -124,3 +124,29 @@ def test_payload_and_gust_events_are_applied():
     assert np.abs(r.log.col("pos_d")[window] + 2.0).max() < 0.1
     # the gust reached the plant's wind: peak 4 m/s east in the middle of its 2 s
     assert float(np.max(r.log.col("wind_e"))) == pytest.approx(4.0, abs=0.1)
+
+
+def test_compiled_closed_loop_equals_interpreted_source(tmp_path):
+    """The fused loop and every kernel it calls, compiled vs interpreted (PMRAC_NO_JIT=1): same flight."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from pmrac_mav.sim.log import FlightLog
+
+    text = Path(S + "thesis_rotor3_severe.toml").read_text()
+    vehicle = Path("configs/vehicles/px4_sih_quadx.toml").resolve()
+    text = text.replace('"../vehicles/px4_sih_quadx.toml"', f'"{vehicle}"').replace("t_s = 10.0", "t_s = 0.4")
+    sc = tmp_path / "short.toml"
+    sc.write_text(text)
+    logs = {}
+    for mode in ("0", "1"):
+        log = tmp_path / f"jit{mode}.npz"
+        env = dict(os.environ, PMRAC_NO_JIT=mode)
+        subprocess.run([sys.executable, "-m", "pmrac_mav.cli", "sim", str(sc), "--duration", "1.0",
+                        "--log", str(log)], check=True, env=env, timeout=600, capture_output=True)
+        logs[mode] = FlightLog.load(log).data
+    assert logs["0"].shape == logs["1"].shape
+    np.testing.assert_allclose(logs["0"], logs["1"], rtol=1e-9, atol=1e-9)
+    assert logs["0"][-1, 23] == 0.6  # the fault was applied (lambda_true_3)

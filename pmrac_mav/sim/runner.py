@@ -211,6 +211,9 @@ def simulate(scenario: ScenarioConfig, architecture: str = "baseline",
     metrics = flight_metrics(log, timeline.first_event_s, timeline.last_event_s,
                              adaptive=ctrl.adaptive)
     metrics["motor_saturation_frac"] = float(counters[0] / counters[1]) if counters[1] else 0.0
+    est = ctrl.estimates()
+    metrics["allocation_fallbacks"] = est.allocation_fallbacks
+    metrics["rejected_inputs"] = est.rejected_inputs
     return SimResult(scenario=scenario, architecture=architecture, log=log, metrics=metrics,
                      crashed=plant.crashed, crash_reason=plant.crash_reason, wall_s=wall,
                      events_applied=list(timeline.applied))
