@@ -117,6 +117,19 @@ def predictor_propagate(S, i_hat, i_meas_prev, k0, k1, k2, F0, F1, F2, dt):
 
 
 @kernel
+def predictor_error(S, P, i_hat, i_meas_prev, i_kpred, i_err, F0, F1, F2, x0, x1, x2, dt):
+    """Propagate the predictor over the interval, store ``e = x - x̂`` at ``S[i_err]``, return ``|e|``."""
+    predictor_propagate(S, i_hat, i_meas_prev, P[i_kpred], P[i_kpred + 1], P[i_kpred + 2], F0, F1, F2, dt)
+    e0 = x0 - S[i_hat]
+    e1 = x1 - S[i_hat + 1]
+    e2 = x2 - S[i_hat + 2]
+    S[i_err] = e0
+    S[i_err + 1] = e1
+    S[i_err + 2] = e2
+    return math.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
+
+
+@kernel
 def clip_lambda(lam, P):
     lo = P[P_LMIN]
     hi = P[P_LMAX]
@@ -202,17 +215,12 @@ def attitude_predictor(S, P, param, wx, wy, wz, s_avg, dt, adapt):
     F0 = P[P_JINV] * m0 + P[P_JINV + 1] * m1 + P[P_JINV + 2] * m2
     F1 = P[P_JINV + 3] * m0 + P[P_JINV + 4] * m1 + P[P_JINV + 5] * m2
     F2 = P[P_JINV + 6] * m0 + P[P_JINV + 7] * m1 + P[P_JINV + 8] * m2
-    predictor_propagate(S, S_W_HAT, S_W_PREV, P[P_KPRED_ATT], P[P_KPRED_ATT + 1], P[P_KPRED_ATT + 2],
-                        F0, F1, F2, dt)
-    e0 = wx - S[S_W_HAT]
-    e1 = wy - S[S_W_HAT + 1]
-    e2 = wz - S[S_W_HAT + 2]
-    S[S_E_ATT] = e0
-    S[S_E_ATT + 1] = e1
-    S[S_E_ATT + 2] = e2
-    en = math.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
+    en = predictor_error(S, P, S_W_HAT, S_W_PREV, P_KPRED_ATT, S_E_ATT, F0, F1, F2, wx, wy, wz, dt)
     if en <= P[P_DZ_ATT]:
         return
+    e0 = S[S_E_ATT]
+    e1 = S[S_E_ATT + 1]
+    e2 = S[S_E_ATT + 2]
     # Bᵀ e = J⁻¹ e (J symmetric)
     b0 = P[P_JINV] * e0 + P[P_JINV + 1] * e1 + P[P_JINV + 2] * e2
     b1 = P[P_JINV + 3] * e0 + P[P_JINV + 4] * e1 + P[P_JINV + 5] * e2
@@ -280,6 +288,23 @@ def attitude_predictor(S, P, param, wx, wy, wz, s_avg, dt, adapt):
 
 
 @kernel
+def thrust_channel_to_rotors(S, P):
+    """``λ̂_p = 2 V_M Λ̂_TTᵀ``, saturated in rotor space, and ``Λ̂_TT = ½ V_Mᵀ λ̂_p`` back."""
+    lam = S[S_LAM_POS:S_LAM_POS + 4]
+    for i in range(4):
+        acc = 0.0
+        for k in range(4):
+            acc += P[P_VM + 4 * i + k] * S[S_LTT + k]
+        lam[i] = 2.0 * acc
+    clip_lambda(lam, P)
+    for k in range(4):
+        acc = 0.0
+        for i in range(4):
+            acc += P[P_VM + 4 * i + k] * lam[i]
+        S[S_LTT + k] = 0.5 * acc
+
+
+@kernel
 def combine_hierarchical(S, P, param):
     """Hierarchical estimate: each independent parameter from the predictor that observes it.
 
@@ -314,17 +339,7 @@ def combine_hierarchical(S, P, param):
             S[S_LTT + k] = acc
     # λ̂ = 2 V_M Λ_TTᵀ (mean from Λ_TT[3], patterns from the attitude channel)
     lam = S[S_LAM_POS:S_LAM_POS + 4]
-    for i in range(4):
-        acc = 0.0
-        for k in range(4):
-            acc += P[P_VM + 4 * i + k] * S[S_LTT + k]
-        lam[i] = 2.0 * acc
-    clip_lambda(lam, P)
-    for k in range(4):
-        acc = 0.0
-        for i in range(4):
-            acc += P[P_VM + 4 * i + k] * lam[i]
-        S[S_LTT + k] = 0.5 * acc
+    thrust_channel_to_rotors(S, P)
     # write the same λ̂ back to the attitude channel
     for i in range(4):
         S[S_LAM_ATT + i] = lam[i]
@@ -387,20 +402,12 @@ def position_predictor(S, P, unified, vx, vy, vz, dt, adapt):
     F0 = (f0 + px * S[S_TH_AP_POS] + S[S_TH_D_POS] - P[P_DFV] * px) / m
     F1 = (f1 + py * S[S_TH_AP_POS + 1] + S[S_TH_D_POS + 1] - P[P_DFV + 1] * py) / m
     F2 = (f2 + pz * S[S_TH_AP_POS + 2] + S[S_TH_D_POS + 2] - P[P_DFV + 2] * pz) / m + G
-    predictor_propagate(S, S_V_HAT, S_V_PREV, P[P_KPRED_POS], P[P_KPRED_POS + 1], P[P_KPRED_POS + 2],
-                        F0, F1, F2, dt)
-    e0 = vx - S[S_V_HAT]
-    e1 = vy - S[S_V_HAT + 1]
-    e2 = vz - S[S_V_HAT + 2]
-    S[S_E_POS] = e0
-    S[S_E_POS + 1] = e1
-    S[S_E_POS + 2] = e2
-    en = math.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
+    en = predictor_error(S, P, S_V_HAT, S_V_PREV, P_KPRED_POS, S_E_POS, F0, F1, F2, vx, vy, vz, dt)
     if en <= P[P_DZ_POS]:
         return
-    b0 = e0 / m
-    b1 = e1 / m
-    b2 = e2 / m
+    b0 = S[S_E_POS] / m
+    b1 = S[S_E_POS + 1] / m
+    b2 = S[S_E_POS + 2] / m
     update_theta(S, S_TH_AP_POS, px * b0, py * b1, pz * b2, P, P_G_AP_POS, P[P_AP_MAX_POS], en, dt)
     update_theta(S, S_TH_D_POS, b0, b1, b2, P, P_G_D_POS, P[P_D_MAX_POS], en, dt)
     gl = P[P_G_L_POS]
@@ -424,14 +431,4 @@ def position_predictor(S, P, unified, vx, vy, vz, dt, adapt):
         for i in range(4):
             acc += P[P_VM + 4 * i + k] * g[i]
         S[S_LTT + k] += dt * gl * 2.0 * acc
-    for i in range(4):
-        acc = 0.0
-        for k in range(4):
-            acc += P[P_VM + 4 * i + k] * S[S_LTT + k]
-        lam[i] = 2.0 * acc
-    clip_lambda(lam, P)
-    for k in range(4):
-        acc = 0.0
-        for i in range(4):
-            acc += P[P_VM + 4 * i + k] * lam[i]
-        S[S_LTT + k] = 0.5 * acc
+    thrust_channel_to_rotors(S, P)
