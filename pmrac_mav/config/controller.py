@@ -83,7 +83,7 @@ class AdaptiveConfig:
     )
     position: SubsystemAdaptation = param(
         default_factory=lambda: SubsystemAdaptation(
-            k_pred=(40.0, 40.0, 40.0), gamma_theta_ap=(0.0, 0.0, 0.0), gamma_theta_d=(1000.0, 1000.0, 5.0),
+            k_pred=(5.0, 5.0, 5.0), gamma_theta_ap=(0.0, 0.0, 0.0), gamma_theta_d=(1200.0, 1200.0, 5.0),
             gamma_lambda=1.0, theta_ap_max=2.0, theta_d_max=8.0,
         ),
         doc="position subsystem (§5.2)",

@@ -4,12 +4,9 @@ Discretisation (DESIGN §5.5).  With ``L = A + K_pred`` the predictor
 ``x̂' = A x̂ + B(ν̂_act + φθ̂) + k(x) + L(x - x̂)`` is
 ``x̂' = -K_pred x̂ + K_pred x + F`` with the forcing
 ``F = A x + B(ν̂_act + φθ̂) + k(x)`` built from *measured* quantities.  Over
-one sample interval the measured state and the forcing are held, and the
-``-K_pred`` part is integrated exactly:
-
-    x̂⁺ = e^{-K dt} x̂ + (1 - e^{-K dt}) (x + F / K)
-
-which is stable for any ``K_pred·dt``.  The interval's forcing uses the
+one sample interval the forcing is held, the measured state moves linearly
+between its two samples, and the ``-K_pred`` part is integrated exactly (see
+:func:`predictor_propagate`), which is stable for any ``K_pred·dt``.  The interval's forcing uses the
 thrusts actually applied over it (the motor-lag model of the thrusts that
 were sent, averaged over the interval), the estimates valid during it and the
 state at its start; the update laws use the error at its end, forward Euler.
@@ -102,16 +99,28 @@ def update_theta(S, i0, y0, y1, y2, P, i_gamma, theta_max, e_norm, dt):
 
 
 @kernel
-def predictor_propagate(S, i_hat, i_meas_prev, k0, k1, k2, F0, F1, F2, dt):
-    """Exact discretisation of ``x̂' = -K x̂ + K x + F`` over ``dt`` with x and F held."""
+def predictor_propagate(S, i_hat, i_meas_prev, k0, k1, k2, F0, F1, F2, x0, x1, x2, dt):
+    """Exact solution of ``x̂' = -K x̂ + K x(t) + F`` over ``dt``.
+
+    ``F`` is held; the measured state ``x(t)`` goes linearly from its value at
+    the start of the interval (``S[i_meas_prev]``) to the new sample ``x``
+    (first-order hold), so that a vehicle that accelerates does not leave a
+    lag of ``a·dt/2`` in the predictor error for the laws to learn::
+
+        x̂⁺ = a x̂ + (1 - a)(x_prev + F/K) + (x - x_prev)(1 - (1 - a)/(K dt)),  a = e^{-K dt}
+
+    Stable for any ``K dt``; ``K → 0`` gives ``x̂⁺ = x̂ + F dt``.
+    """
     ks = (k0, k1, k2)
     Fs = (F0, F1, F2)
+    xs = (x0, x1, x2)
     for i in range(3):
         k = ks[i]
-        x = S[i_meas_prev + i]
-        if k > 1e-9:
+        xp = S[i_meas_prev + i]
+        if k > 1e-9 and dt > 0.0:
             a = math.exp(-k * dt)
-            S[i_hat + i] = a * S[i_hat + i] + (1.0 - a) * (x + Fs[i] / k)
+            S[i_hat + i] = (a * S[i_hat + i] + (1.0 - a) * (xp + Fs[i] / k)
+                            + (xs[i] - xp) * (1.0 - (1.0 - a) / (k * dt)))
         else:
             S[i_hat + i] += dt * Fs[i]
 
@@ -119,7 +128,8 @@ def predictor_propagate(S, i_hat, i_meas_prev, k0, k1, k2, F0, F1, F2, dt):
 @kernel
 def predictor_error(S, P, i_hat, i_meas_prev, i_kpred, i_err, F0, F1, F2, x0, x1, x2, dt):
     """Propagate the predictor over the interval, store ``e = x - x̂`` at ``S[i_err]``, return ``|e|``."""
-    predictor_propagate(S, i_hat, i_meas_prev, P[i_kpred], P[i_kpred + 1], P[i_kpred + 2], F0, F1, F2, dt)
+    predictor_propagate(S, i_hat, i_meas_prev, P[i_kpred], P[i_kpred + 1], P[i_kpred + 2], F0, F1, F2,
+                        x0, x1, x2, dt)
     e0 = x0 - S[i_hat]
     e1 = x1 - S[i_hat + 1]
     e2 = x2 - S[i_hat + 2]
