@@ -1,0 +1,418 @@
+"""Command-line entry points of the MAVLink layer: ``sitl``, ``run``, ``inject``, ``profile``.
+
+:func:`add_subcommands` registers them on the ``pmrac-mav`` parser; each
+subparser sets ``func`` to a function ``(args) -> exit status`` that maps
+one-to-one onto the library (:mod:`sitl.mavlink_vehicle`,
+:mod:`pmrac_mav.runtime.companion`, :mod:`pmrac_mav.runtime.inject`).
+
+Exit status: 0 success; 1 a runtime failure (no autopilot, a refused or
+unanswered command), printed as one line; bad input (files, values) raises
+``ValueError`` / ``ConfigError`` for the main program to report (status 2);
+``run`` ends with 3 if its safety hold fired.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import signal
+import sys
+from pathlib import Path
+
+EXIT_OK = 0
+EXIT_FAIL = 1
+EXIT_SAFETY_HOLD = 3
+
+DEFAULT_VEHICLE_NAME = "px4_sih_quadx.toml"
+DEFAULT_COMPANION_URL = "udpin:0.0.0.0:14540"
+DEFAULT_GCS_URL = "udpin:0.0.0.0:14550"
+
+
+def default_vehicle_path() -> Path:
+    """The PX4 SIH quad-X vehicle file (repository checkout or installed package data)."""
+    here = Path(__file__).resolve()
+    for cand in (here.parents[2] / "configs" / "vehicles" / DEFAULT_VEHICLE_NAME,
+                 here.parents[1] / "data" / DEFAULT_VEHICLE_NAME):
+        if cand.is_file():
+            return cand
+    raise ValueError(f"default vehicle file {DEFAULT_VEHICLE_NAME} not found; pass --vehicle FILE")
+
+
+def _fail(cmd: str, exc: BaseException) -> int:
+    print(f"pmrac-mav {cmd}: error: {exc}", file=sys.stderr, flush=True)
+    return EXIT_FAIL
+
+
+def _say(prefix: str, quiet: bool = False):
+    if quiet:
+        return lambda text: None
+    return lambda text: print(f"{prefix}: {text}", file=sys.stderr, flush=True)
+
+
+def _key_values(items, what: str, cast=float) -> dict:
+    out = {}
+    for item in items or ():
+        name, sep, value = item.partition("=")
+        if not sep or not name:
+            raise ValueError(f"{what}: expected NAME=VALUE, got {item!r}")
+        try:
+            out[name.strip()] = cast(value)
+        except ValueError:
+            raise ValueError(f"{what}: {name}: not a number: {value!r}") from None
+    return out
+
+
+# --------------------------------------------------------------------------- sitl
+def cmd_sitl(args) -> int:
+    """Run the SITL vehicle until SIGINT/SIGTERM (or ``--duration`` of simulated time)."""
+    from ..config.scenario import load_scenario
+    from ..config.sensors import SensorsConfig
+    from ..config.vehicle import load_vehicle
+    from ..runtime.transport import parse_url
+    from sitl.mavlink_vehicle import DEFAULT_RATES_HZ, DEFAULT_URLS, SitlOptions, build_sitl
+
+    from dataclasses import replace
+
+    urls = args.connect or list(DEFAULT_URLS)
+    for u in urls:
+        parse_url(u)  # bad URL: one-line ValueError
+    rates = _key_values(args.rate, "--rate")
+    unknown = set(rates) - set(DEFAULT_RATES_HZ)
+    if unknown:
+        raise ValueError(f"--rate: unknown stream {sorted(unknown)[0]} (known: {', '.join(DEFAULT_RATES_HZ)})")
+    params = _key_values(args.param, "--param")
+    opts = SitlOptions(rates_hz=rates, params=params, timeline_start=args.timeline_start,
+                       timeline_delay_s=args.timeline_delay, log_path=args.log,
+                       actuator_group=args.actuator_group)
+    say = _say("sitl", args.quiet)
+    scenario = load_scenario(args.scenario) if args.scenario else None
+    if scenario is not None and args.perfect_sensors:
+        scenario = replace(scenario, sensors=SensorsConfig(enabled=False))
+    vehicle = None
+    if scenario is None:
+        vehicle = load_vehicle(args.vehicle or default_vehicle_path())
+    sitl = build_sitl(scenario=scenario, vehicle=vehicle, seed=args.seed, lockstep=args.lockstep,
+                      lockstep_timeout_s=args.lockstep_timeout, options=opts, log=say,
+                      sensors=SensorsConfig(enabled=False) if args.perfect_sensors else None)
+    if not args.lockstep and args.speed != 1.0:
+        sitl.clock.speed = args.speed
+    try:
+        sitl.open(urls)
+    except OSError as exc:
+        sitl.close()
+        return _fail("sitl", f"cannot open a link: {exc.strerror or exc}")
+    stop = lambda *_: sitl.stop()  # noqa: E731
+    old = {sig: signal.signal(sig, stop) for sig in (signal.SIGINT, signal.SIGTERM)}
+    clock = f"lockstep (timeout {sitl.clock.timeout_s:g} s)" if args.lockstep else f"real time x{args.speed:g}"
+    say(f"vehicle {sitl.vehicle.name}, {clock}, links {', '.join(urls)}"
+        + (f", scenario {scenario.name}" if scenario else ""))
+    try:
+        sitl.run(duration_s=args.duration or None)
+    finally:
+        for sig, h in old.items():
+            signal.signal(sig, h)
+        sitl.close()
+        lat = sitl.answer_latency_ms()
+        timeouts = f" ({sitl.clock.timeouts} lockstep timeouts)" if args.lockstep else ""
+        say(f"stopped at t = {sitl.t_s:.3f} s{timeouts}"
+            + (f"; attitude sample -> setpoint {lat['n']} answers, p50 {lat['p50']:.3f} ms p99 {lat['p99']:.3f} ms"
+               if lat else ""))
+    return EXIT_OK
+
+
+def _add_sitl(sub) -> None:
+    from sitl.clock import DEFAULT_LOCKSTEP_TIMEOUT_S
+    from sitl.mavlink_vehicle import DEFAULT_RATES_HZ, DEFAULT_URLS, PARAM_SPECS
+
+    params = ", ".join(s.name for s in PARAM_SPECS)
+    p = sub.add_parser(
+        "sitl", help="start the PX4-like SITL vehicle (MAVLink endpoint around the simulated plant)",
+        description="The simulated quadrotor behind a PX4-like MAVLink endpoint: MAVSDK, MAVProxy and "
+                    "'pmrac-mav run' connect to it unchanged.",
+        epilog=f"Parameters (PARAM_SET, live): {params}. Streams (--rate NAME=HZ): "
+               + ", ".join(f"{k} {v:g}" for k, v in DEFAULT_RATES_HZ.items()) + " Hz.")
+    p.add_argument("--connect", action="append", metavar="URL",
+                   help=f"link (repeatable); default: {' and '.join(DEFAULT_URLS)} "
+                        "(the offboard/API port and the ground-station port, as PX4 SITL)")
+    p.add_argument("--lockstep", action="store_true",
+                   help="advance physics only as the controller answers each attitude sample (deterministic, "
+                        "faster than real time); default: real time")
+    p.add_argument("--lockstep-timeout", type=float, default=DEFAULT_LOCKSTEP_TIMEOUT_S, metavar="S",
+                   help=f"wall-clock wait for an answer before falling back to real time "
+                        f"(default {DEFAULT_LOCKSTEP_TIMEOUT_S:g})")
+    p.add_argument("--speed", type=float, default=1.0, metavar="X", help="real-time clock: simulate X times "
+                   "faster than the wall clock (default 1)")
+    p.add_argument("--scenario", metavar="FILE", help="scenario TOML: vehicle, sensors, seed, physics rate, "
+                   "controller rates, timeline (played on the SITL clock)")
+    p.add_argument("--vehicle", metavar="FILE",
+                   help=f"vehicle TOML without a scenario (default {DEFAULT_VEHICLE_NAME})")
+    p.add_argument("--seed", type=int, help="RNG seed (sensor noise, turbulence); default: the scenario's, else 0")
+    p.add_argument("--perfect-sensors", action="store_true", help="no sensor noise or bias")
+    p.add_argument("--timeline-start", choices=("arm", "boot"), default="arm",
+                   help="scenario time 0 at the first arming (default) or at start")
+    p.add_argument("--timeline-delay", type=float, default=0.0, metavar="S",
+                   help="add S seconds to every event time")
+    p.add_argument("--rate", action="append", metavar="NAME=HZ", help="default rate of a stream (0 = off)")
+    p.add_argument("--param", action="append", metavar="NAME=VALUE", help="initial parameter value")
+    p.add_argument("--actuator-group", type=int, default=0, help="SET_ACTUATOR_CONTROL_TARGET group accepted")
+    p.add_argument("--log", metavar="FILE", help="truth log CSV (50 Hz of simulated time)")
+    p.add_argument("--duration", type=float, default=0.0, metavar="S", help="stop after S s of simulated time")
+    p.add_argument("--quiet", action="store_true", help="no status lines on stderr")
+    p.set_defaults(func=cmd_sitl)
+
+
+# --------------------------------------------------------------------------- run
+def build_companion(args):
+    """(transport, core) for ``run``: controller, reference and runtime settings from the flags."""
+    from dataclasses import replace
+
+    from ..config.controller import load_controller_config
+    from ..config.scenario import load_scenario
+    from ..config.vehicle import load_vehicle
+    from ..controller import Controller
+    from .companion import CompanionCore, CompanionLog, runtime_config_from_toml, warm_up
+    from .transport import PymavlinkTransport
+
+    scenario = load_scenario(args.scenario) if args.scenario else None
+    if args.vehicle:
+        vehicle = load_vehicle(args.vehicle)
+    elif scenario is not None:
+        vehicle = scenario.vehicle
+    else:
+        vehicle = load_vehicle(default_vehicle_path())
+    ctrl_path = args.config or (scenario.controller_path if scenario else None)
+    ctrl_cfg = load_controller_config(ctrl_path)
+    if args.parametrisation:
+        ctrl_cfg = replace(ctrl_cfg, adaptive=replace(ctrl_cfg.adaptive, parametrisation=args.parametrisation))
+    overrides = dict(
+        system_id=args.system_id, target_system=args.target_system, arm=args.arm or None,
+        offboard=args.offboard or None, duration_s=args.duration, inner_hz=args.inner_hz,
+        outer_hz=args.outer_hz, estimates_hz=args.estimates_hz, lockstep=args.lockstep or None,
+        attitude_timeout_s=args.attitude_timeout, position_timeout_s=args.position_timeout,
+        connect_timeout_s=args.connect_timeout, on_exit=args.on_exit, hover_alt_m=args.hover_alt,
+        takeoff_s=args.takeoff, actuator_group=args.actuator_group, actuator_range=args.actuator_range,
+        stream_before_offboard_s=args.stream_before_offboard)
+    if scenario is not None:
+        if args.inner_hz is None:
+            overrides["inner_hz"] = scenario.controller_rates.inner_hz
+        if args.outer_hz is None:
+            overrides["outer_hz"] = scenario.controller_rates.outer_hz
+        if args.takeoff is None:
+            overrides["takeoff_s"] = scenario.reference.takeoff_s
+    cfg = runtime_config_from_toml(args.runtime_config, **overrides)
+    controller = Controller(vehicle, ctrl_cfg, architecture=args.controller)
+    warm_up(controller)
+    log = None
+    if args.log:
+        log = CompanionLog(args.log, {
+            "source": "pmrac-mav run", "controller": args.controller, "vehicle": vehicle.name,
+            "scenario": scenario.name if scenario else "companion", "connect": args.connect,
+            "inner_hz": cfg.inner_hz, "outer_hz": cfg.outer_hz,
+            "note": "pos/vel/attitude are the autopilot's estimates; truth columns are NaN"})
+    core = CompanionCore(controller, cfg, reference=scenario.reference if scenario else None, log=log,
+                         say=_say("run", args.quiet))
+    transport = PymavlinkTransport(args.connect, source_system=cfg.system_id,
+                                   source_component=cfg.component_id, tlog=args.tlog,
+                                   connect_timeout_s=cfg.connect_timeout_s)
+    return transport, core
+
+
+def cmd_run(args) -> int:
+    """The companion flight controller process."""
+    from .companion import Companion, CompanionError
+
+    transport, core = build_companion(args)
+    comp = Companion(transport, core, handle_signals=True)
+    try:
+        result = asyncio.run(comp.run())
+    except (CompanionError, OSError) as exc:
+        return _fail("run", exc)
+    lat = result.latency_percentiles_ms()
+    summary = {"reason": result.reason, "flew": result.flew, "safety_hold": result.safety_hold,
+               "counters": dict(result.counters), "latency_ms": lat, "sim_span_s": result.sim_span_s,
+               "wall_span_s": result.wall_span_s, "realtime_factor": result.realtime_factor}
+    if args.stats:
+        Path(args.stats).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.stats).write_text(json.dumps(summary, indent=1) + "\n")
+    if not args.quiet:
+        lat_text = (f", telemetry->setpoint p50 {lat['p50']:.3f} ms p99 {lat['p99']:.3f} ms" if lat else "")
+        rtf = result.realtime_factor
+        print(f"run: {result.reason}; {result.counters.get('setpoints', 0)} setpoints, "
+              f"{result.sim_span_s:.1f} s of autopilot time in {result.wall_span_s:.1f} s"
+              + (f" ({rtf:.1f}x real time)" if rtf else "") + lat_text, file=sys.stderr, flush=True)
+    return result.exit_status
+
+
+def _add_run(sub) -> None:
+    from ..config.controller import ARCHITECTURES, PARAMETRISATIONS
+    from . import companion as C
+
+    p = sub.add_parser(
+        "run", help="the companion flight controller: connect to the autopilot and fly",
+        description="Connect to a PX4(-like) autopilot over MAVLink, stream motor setpoints "
+                    "(SET_ACTUATOR_CONTROL_TARGET), optionally switch to OFFBOARD and arm, take off to the "
+                    "reference and track it with the chosen controller.",
+        epilog="Exit status: 0 done, 1 connection/handshake failure, 2 bad input, 3 safety hold.")
+    p.add_argument("--connect", default=DEFAULT_COMPANION_URL, metavar="URL",
+                   help=f"autopilot link (default {DEFAULT_COMPANION_URL}; udpin/udpout/tcp/tcpin/serial)")
+    p.add_argument("--controller", choices=ARCHITECTURES, default="hierarchical",
+                   help="controller architecture (default hierarchical)")
+    p.add_argument("--config", metavar="FILE", help="controller gains TOML (default: the scenario's, else built-in)")
+    p.add_argument("--parametrisation", choices=PARAMETRISATIONS, help="attitude effectiveness parametrisation")
+    p.add_argument("--scenario", metavar="FILE", help="take vehicle, reference, loop rates and take-off time "
+                   "from a scenario file")
+    p.add_argument("--vehicle", metavar="FILE",
+                   help=f"vehicle TOML (default: the scenario's, else {DEFAULT_VEHICLE_NAME})")
+    p.add_argument("--runtime-config", metavar="FILE", help="TOML with a [runtime] table (RuntimeConfig keys)")
+    p.add_argument("--arm", action="store_true", help="arm after entering OFFBOARD")
+    p.add_argument("--offboard", action="store_true", help="switch the autopilot to OFFBOARD after streaming")
+    p.add_argument("--duration", type=float, metavar="S",
+                   help="stop after S s of autopilot time from the first sample (default: until SIGINT/SIGTERM)")
+    p.add_argument("--on-exit", choices=("land", "hold", "none"), help="ask the autopilot to land (default), "
+                   "hold or nothing when stopping")
+    p.add_argument("--lockstep", action="store_true", help="the autopilot is a lockstep SITL: judge telemetry "
+                   "staleness on message time (wall-clock limits 30x longer)")
+    p.add_argument("--inner-hz", type=float, help=f"attitude sample rate requested (default {C.DEFAULT_INNER_HZ:g})")
+    p.add_argument("--outer-hz", type=float, help=f"position sample rate requested (default {C.DEFAULT_OUTER_HZ:g})")
+    p.add_argument("--estimates-hz", type=float, help=f"NAMED_VALUE_FLOAT estimates rate "
+                   f"(default {C.DEFAULT_ESTIMATES_HZ:g}, 0 = off)")
+    p.add_argument("--attitude-timeout", type=float, metavar="S",
+                   help=f"attitude staleness limit (default {C.DEFAULT_ATTITUDE_TIMEOUT_S:g})")
+    p.add_argument("--position-timeout", type=float, metavar="S",
+                   help=f"position staleness limit (default {C.DEFAULT_POSITION_TIMEOUT_S:g})")
+    p.add_argument("--connect-timeout", type=float, metavar="S",
+                   help=f"wait for the autopilot (default {C.DEFAULT_CONNECT_TIMEOUT_S:g})")
+    p.add_argument("--stream-before-offboard", type=float, metavar="S",
+                   help=f"setpoint stream before asking for OFFBOARD (default {C.DEFAULT_STREAM_BEFORE_OFFBOARD_S:g})")
+    p.add_argument("--hover-alt", type=float, metavar="M", help="without a scenario: hover this high above the "
+                   f"take-off point (default {C.DEFAULT_HOVER_ALT_M:g})")
+    p.add_argument("--takeoff", type=float, metavar="S", help=f"take-off climb time (default {C.DEFAULT_TAKEOFF_S:g})")
+    p.add_argument("--system-id", type=int, help="our MAVLink system id (default 1, the vehicle's)")
+    p.add_argument("--target-system", type=int, help="autopilot system id (default: the first heard)")
+    p.add_argument("--actuator-group", type=int, help="SET_ACTUATOR_CONTROL_TARGET group_mlx (default 0)")
+    p.add_argument("--actuator-range", choices=("unit", "symmetric"), help="controls 0..1 (default) or -1..1")
+    p.add_argument("--log", metavar="FILE", help="controller log CSV (one row per outer step, flushed)")
+    p.add_argument("--tlog", metavar="FILE", help="telemetry log of all MAVLink traffic")
+    p.add_argument("--stats", metavar="FILE", help="write counters and latency percentiles as JSON at exit")
+    p.add_argument("--quiet", action="store_true", help="no status lines on stderr")
+    p.set_defaults(func=cmd_run)
+
+
+# --------------------------------------------------------------------------- inject / profile
+def cmd_inject(args) -> int:
+    from .inject import InjectError, make_injector
+
+    async def go():
+        if args.what == "motor":
+            backend = args.backend if args.backend != "auto" else ("mavsdk" if args.efficiency is None else "pymavlink")
+        else:
+            backend = "pymavlink" if args.backend == "auto" else args.backend
+        inj = make_injector(args.connect, backend, timeout_s=args.timeout, verbose=args.verbose)
+        async with inj:
+            if args.what == "motor":
+                if args.efficiency is not None:
+                    await inj.motor_efficiency(args.motor, args.efficiency)
+                    return f"motor {args.motor} efficiency {args.efficiency:g} (SIM_MOT{args.motor}_EFF)"
+                await inj.motor_failure(args.motor, off=args.off)
+                return f"motor {args.motor} {'off' if args.off else 'on'} (MAV_CMD_INJECT_FAILURE, {backend})"
+            await inj.wind(args.speed, args.from_deg, args.turb, args.tc)
+            return (f"wind {args.speed:g} m/s from {args.from_deg:g} deg"
+                    + (f", turbulence {args.turb:g} m/s" if args.turb is not None else ""))
+
+    if args.what == "motor" and not 1 <= args.motor <= 4:
+        raise ValueError(f"motor must be 1..4 (PX4 quad-X numbering), got {args.motor}")
+    try:
+        done = asyncio.run(go())
+    except (InjectError, OSError) as exc:
+        return _fail("inject", exc)
+    print(f"inject: {done}", file=sys.stderr, flush=True)
+    return EXIT_OK
+
+
+def cmd_profile_play(args) -> int:
+    from ..config.scenario import load_scenario
+    from .inject import InjectError, make_injector, play_profile
+
+    sc = load_scenario(args.file)
+    delay = args.delay if args.delay is not None else (0.0 if sc.initial.on_ground else sc.reference.takeoff_s)
+
+    async def go():
+        async with make_injector(args.connect, args.backend, timeout_s=args.timeout, verbose=args.verbose) as inj:
+            return await play_profile(sc.events, inj, start=args.start, delay_s=delay,
+                                      say=_say("profile", args.quiet))
+
+    try:
+        n = asyncio.run(go())
+    except (InjectError, OSError) as exc:
+        return _fail("profile play", exc)
+    print(f"profile: {sc.name}: {len(sc.events)} events played, {n} updates sent", file=sys.stderr, flush=True)
+    return EXIT_OK
+
+
+def _add_connect(p, default, suppress: bool = False) -> None:
+    p.add_argument("--connect", default=argparse.SUPPRESS if suppress else default, metavar="URL",
+                   help=f"link to the vehicle (default {default}; MAVSDK-style URLs work too)")
+
+
+def _add_inject(sub) -> None:
+    from .inject import DEFAULT_TIMEOUT_S
+
+    p = sub.add_parser("inject", help="one live fault or wind event over MAVLink",
+                       description="Send one event: motor efficiency (PARAM_SET SIM_MOTn_EFF), motor off/on "
+                                   "(MAV_CMD_INJECT_FAILURE) or wind (PARAM_SET SIM_WIND_*).")
+    _add_connect(p, DEFAULT_GCS_URL)
+    common = argparse.ArgumentParser(add_help=False)
+    _add_connect(common, DEFAULT_GCS_URL, suppress=True)
+    common.add_argument("--backend", choices=("auto", "pymavlink", "mavsdk"), default="auto",
+                        help="auto: MAVSDK FailureAsync for off/on, pymavlink for parameters")
+    common.add_argument("--timeout", type=float, default=DEFAULT_TIMEOUT_S, metavar="S",
+                        help=f"connection / answer timeout (default {DEFAULT_TIMEOUT_S:g})")
+    common.add_argument("--verbose", action="store_true", help="show MAVSDK's own log")
+    what = p.add_subparsers(dest="what", metavar="EVENT")
+    what.required = True
+    m = what.add_parser("motor", parents=[common], help="motor N --efficiency X | --off | --on")
+    m.add_argument("motor", type=int, help="motor number 1..4 (PX4 quad-X)")
+    g = m.add_mutually_exclusive_group(required=True)
+    g.add_argument("--efficiency", type=float, metavar="X", help="efficiency lambda in [0, 1]")
+    g.add_argument("--off", action="store_true", help="stop the motor (failure type OFF)")
+    g.add_argument("--on", action="store_true", help="restore the motor (failure type OK)")
+    w = what.add_parser("wind", parents=[common], help="wind --speed S --from DEG [--turb T]")
+    w.add_argument("--speed", type=float, required=True, metavar="S", help="mean speed (m/s)")
+    w.add_argument("--from", dest="from_deg", type=float, required=True, metavar="DEG",
+                   help="direction the wind comes FROM (deg; 270 blows towards East)")
+    w.add_argument("--turb", type=float, metavar="T", help="turbulence intensity (m/s)")
+    w.add_argument("--tc", type=float, metavar="S", help="turbulence time constant (s)")
+    p.set_defaults(func=cmd_inject)
+
+
+def _add_profile(sub) -> None:
+    from .inject import DEFAULT_TIMEOUT_S
+
+    p = sub.add_parser("profile", help="fault/wind test profiles (a scenario's timeline) over MAVLink")
+    what = p.add_subparsers(dest="action", metavar="ACTION")
+    what.required = True
+    pl = what.add_parser("play", help="play a scenario's timeline live",
+                         description="Send a scenario's events at their times (vehicle clock) with "
+                                     "MAV_CMD_INJECT_FAILURE and PARAM_SET; ramps and gusts as series of updates.")
+    pl.add_argument("file", help="scenario TOML file")
+    _add_connect(pl, DEFAULT_GCS_URL)
+    pl.add_argument("--backend", choices=("pymavlink", "mavsdk"), default="pymavlink",
+                    help="pymavlink (default; follows the vehicle clock) or mavsdk (wall clock)")
+    pl.add_argument("--start", choices=("now", "arm"), default="now",
+                    help="profile time 0 now (default) or when the vehicle is first armed")
+    pl.add_argument("--delay", type=float, metavar="S", help="extra delay; default: the take-off time for "
+                    "scenarios that start in hover (the vehicle climbs first), else 0")
+    pl.add_argument("--timeout", type=float, default=DEFAULT_TIMEOUT_S, metavar="S",
+                    help=f"connection / answer timeout (default {DEFAULT_TIMEOUT_S:g})")
+    pl.add_argument("--verbose", action="store_true", help="show MAVSDK's own log")
+    pl.add_argument("--quiet", action="store_true", help="no progress lines")
+    pl.set_defaults(func=cmd_profile_play)
+
+
+def add_subcommands(subparsers) -> None:
+    """Register ``sitl``, ``run``, ``inject`` and ``profile`` on the ``pmrac-mav`` parser."""
+    _add_sitl(subparsers)
+    _add_run(subparsers)
+    _add_inject(subparsers)
+    _add_profile(subparsers)

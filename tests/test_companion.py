@@ -1,0 +1,367 @@
+"""The companion runtime over the in-memory transport: handshake, flight, safety at the edge.
+
+The autopilot is the real SITL vehicle (lockstep clock) driven in the same
+event loop through a bridge link, so there are no sockets and no timing
+thresholds: every wait below is a generous upper bound on wall time, the
+flight itself runs on simulated time.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import time
+
+import numpy as np
+import pytest
+
+from pmrac_mav.config.sensors import SensorsConfig
+from pmrac_mav.config.vehicle import load_vehicle
+from pmrac_mav.controller import Controller
+from pmrac_mav.core import layout as L
+from pmrac_mav.runtime.companion import (
+    CommandFailed, CommandTimeout, Companion, CompanionCore, CompanionLog, ConnectionTimeout, RuntimeConfig,
+    warm_up,
+)
+from pmrac_mav.runtime.transport import (
+    PX4_AUTO_LAND, PX4_AUTO_LOITER, PX4_MAIN_AUTO, PX4_MODE_HOLD, PX4_MODE_OFFBOARD, MemoryTransport, mavlink as M,
+    memory_pair, packer,
+)
+from pmrac_mav.sim.log import FlightLog
+from sitl.clock import LockstepClock
+from sitl.mavlink_vehicle import MavlinkVehicle, SitlOptions
+from sitl.plant import Plant
+
+WAIT_S = 120.0  # upper bound on wall time for anything below (slow CI); normally a second or two
+
+
+@pytest.fixture(scope="module")
+def vehicle_cfg():
+    return load_vehicle("configs/vehicles/px4_sih_quadx.toml")
+
+
+@pytest.fixture(scope="module")
+def warm_controller(vehicle_cfg):
+    ctrl = Controller(vehicle_cfg, architecture="hierarchical")
+    warm_up(ctrl)  # numba compile / cache load once per module
+    return ctrl
+
+
+class BridgeLink:
+    """SITL-side link whose other end is the companion's MemoryTransport."""
+
+    fd = None
+    url = "bridge"
+
+    def __init__(self, transport: MemoryTransport):
+        self.t = transport
+        transport.peer = self
+        self.mav = M.MAVLink(None, srcSystem=1, srcComponent=1)
+        self._parser = M.MAVLink(None)
+        self.inbox: list = []
+        self.sent_by_companion: list = []
+        self.drop = None          # predicate on companion messages to drop (tests)
+        self.closed = False
+        self._closed = False
+
+    def feed(self, packet: bytes) -> None:  # the companion sent something
+        for m in self._parser.parse_buffer(bytearray(packet)) or []:
+            self.sent_by_companion.append(m)
+            if self.drop is None or not self.drop(m):
+                self.inbox.append(m)
+
+    def send(self, msg) -> None:
+        self.t.feed(msg.pack(self.mav))
+
+    def write(self, raw: bytes) -> None:
+        self.t.feed(raw)
+
+    def read(self) -> list:
+        msgs, self.inbox = self.inbox, []
+        return msgs
+
+    def close(self) -> None:
+        self.closed = True
+
+
+class Rig:
+    """SITL (lockstep) + companion in one event loop."""
+
+    def __init__(self, vehicle_cfg, ctrl, tmp_path=None, sitl_params=None, lockstep_timeout_s=5.0, **cfg):
+        plant = Plant(vehicle_cfg, seed=5, sensors=SensorsConfig(enabled=False))
+        self.sitl = MavlinkVehicle(plant, options=SitlOptions(params=sitl_params or {}),
+                                   clock=LockstepClock(timeout_s=lockstep_timeout_s))
+        self.tr = MemoryTransport(source_system=1, source_component=191,
+                                  tlog=(tmp_path / "run.tlog") if tmp_path else None)
+        self.link = BridgeLink(self.tr)
+        self.sitl.add_link(self.link)
+        ctrl.reset()
+        self.ctrl = ctrl
+        defaults = dict(arm=True, offboard=True, stream_before_offboard_s=0.6, takeoff_s=2.0, lockstep=True,
+                        command_timeout_s=2.0)
+        defaults.update(cfg)
+        self.cfg = RuntimeConfig(**defaults)
+        self.messages: list = []
+        self.log = CompanionLog(tmp_path / "run.csv", {"source": "test"}) if tmp_path else None
+        self.core = CompanionCore(ctrl, self.cfg, log=self.log, say=self.messages.append)
+        self.comp = Companion(self.tr, self.core, exit_wait_s=1.0)
+        self.polling = True
+        self._driver = None
+        self.task = None
+
+    async def _drive(self):
+        while True:
+            if self.polling:
+                self.sitl.poll(time.monotonic())
+                await asyncio.sleep(0)  # let the companion answer, then step again
+            else:
+                await asyncio.sleep(0.001)
+
+    async def start(self):
+        self._driver = asyncio.create_task(self._drive())
+        self.task = asyncio.create_task(self.comp.run())
+
+    async def until(self, pred, what: str = "condition"):
+        deadline = time.monotonic() + WAIT_S
+        while not pred():
+            if self.task is not None and self.task.done():
+                self.task.result()  # raise the companion's error, if any
+                if not pred():
+                    raise AssertionError(f"companion ended before {what}")
+            if time.monotonic() > deadline:
+                raise AssertionError(f"timed out waiting for {what}")
+            await asyncio.sleep(0.002)
+
+    async def fly_to_hover(self):
+        await self.start()
+        await self.until(lambda: self.core.flying, "flying")
+        t0 = self.core._t0
+        await self.until(lambda: self.sitl.t_s > t0 + self.cfg.takeoff_s + 1.0, "hover")
+
+    async def stop(self):
+        self.comp.stop("test done")
+        try:
+            return await asyncio.wait_for(self.task, WAIT_S)
+        finally:
+            self._driver.cancel()
+            await asyncio.gather(self._driver, return_exceptions=True)
+
+    def companion_sent(self, kind: str) -> list:
+        return [m for m in self.link.sent_by_companion if m.get_type() == kind]
+
+    def mode_commands(self) -> list:
+        return [(int(m.param2), int(m.param3)) for m in self.companion_sent("COMMAND_LONG")
+                if m.command == M.MAV_CMD_DO_SET_MODE]
+
+    def feed_as(self, msg, system: int = 1, component: int = 1) -> None:
+        self.tr.feed(packer(system, component)(msg))
+
+
+# --------------------------------------------------------------------------- flight
+async def test_handshake_takeoff_and_hover(vehicle_cfg, warm_controller, tmp_path):
+    rig = Rig(vehicle_cfg, warm_controller, tmp_path)
+    await rig.fly_to_hover()
+    sitl = rig.sitl
+    assert sitl.armed and sitl.custom_mode == PX4_MODE_OFFBOARD
+    pos = sitl.plant.truth().pos_ned_m
+    assert abs(pos[2] + 2.0) < 0.3 and math.hypot(pos[0], pos[1]) < 0.3  # hover 2 m above take-off point
+    # the handshake PX4 expects: stream first, then OFFBOARD, then ARM
+    first_sp = rig.companion_sent("SET_ACTUATOR_CONTROL_TARGET")[0]
+    cmds = [m.command for m in rig.companion_sent("COMMAND_LONG")]
+    assert cmds[:3] == [M.MAV_CMD_SET_MESSAGE_INTERVAL] * 3
+    assert cmds.index(M.MAV_CMD_DO_SET_MODE) < cmds.index(M.MAV_CMD_COMPONENT_ARM_DISARM)
+    assert sitl.stats["offboard_refused"] == 0
+    # setpoints answer attitude samples: time_usec is the sample's time
+    sps = rig.companion_sent("SET_ACTUATOR_CONTROL_TARGET")
+    assert first_sp.time_usec % 1000 == 0 and all(b.time_usec > a.time_usec for a, b in zip(sps, sps[1:]))
+    # companion heartbeat identity
+    hb = rig.companion_sent("HEARTBEAT")[0]
+    assert hb.type == M.MAV_TYPE_ONBOARD_CONTROLLER and hb.autopilot == M.MAV_AUTOPILOT_INVALID
+    assert hb.get_srcComponent() == 191
+    # estimates on NAMED_VALUE_FLOAT
+    names = {m.name for m in rig.companion_sent("NAMED_VALUE_FLOAT")}
+    assert {"lam_hat_1", "lam_hat_4", "thd_pos_n", "thd_pos_d"} <= names
+    res = await rig.stop()
+    assert res.flew and not res.safety_hold and res.reason == "test done"
+    # on exit: LAND asked, no setpoint after it
+    assert rig.mode_commands()[-1] == (PX4_MAIN_AUTO, PX4_AUTO_LAND)
+    last_cmd = max(i for i, m in enumerate(rig.link.sent_by_companion) if m.get_type() == "COMMAND_LONG")
+    assert not [m for m in rig.link.sent_by_companion[last_cmd:] if m.get_type() == "SET_ACTUATOR_CONTROL_TARGET"]
+    # logs were flushed and are readable
+    log = FlightLog.load(tmp_path / "run.csv")
+    assert len(log) > 50 and np.all(np.diff(log.t) > 0)
+    assert abs(log.col("pos_d")[-1] + 2.0) < 0.3
+    from pymavlink import mavutil
+
+    tl = mavutil.mavlink_connection(str(tmp_path / "run.tlog"), dialect="common")
+    kinds = set()
+    while (m := tl.recv_match()) is not None:
+        kinds.add(m.get_type())
+    tl.close()
+    assert {"ATTITUDE_QUATERNION", "SET_ACTUATOR_CONTROL_TARGET", "COMMAND_ACK", "HEARTBEAT"} <= kinds
+    # nothing left running
+    assert rig.task.done() and rig.core.phase == "exiting"
+
+
+async def test_lockstep_flight_is_deterministic(vehicle_cfg, warm_controller, tmp_path):
+    runs = []
+    for k in range(2):
+        d = tmp_path / f"r{k}"
+        d.mkdir()
+        rig = Rig(vehicle_cfg, warm_controller, d, estimates_hz=0.0)
+        await rig.start()
+        await rig.until(lambda: rig.sitl.t_s > 3.0, "3 s of flight")
+        rig.polling = False  # freeze the autopilot at a sample boundary, then stop
+        t_end = rig.sitl.t_s
+        await rig.stop()
+        log = FlightLog.load(d / "run.csv")
+        runs.append((t_end, log.data[log.t <= 2.9]))
+    a, b = runs[0][1], runs[1][1]
+    assert a.shape == b.shape and a.shape[0] > 50
+    np.testing.assert_array_equal(np.nan_to_num(a, nan=-7.0), np.nan_to_num(b, nan=-7.0))
+
+
+async def test_dt_comes_from_message_timestamps(vehicle_cfg, warm_controller):
+    rig = Rig(vehicle_cfg, warm_controller)
+    await rig.fly_to_hover()
+    last = rig.companion_sent("SET_ACTUATOR_CONTROL_TARGET")[-1]
+    assert rig.ctrl.S[L.S_T_INNER] == pytest.approx(last.time_usec * 1e-6)
+    await rig.stop()
+
+
+# --------------------------------------------------------------------------- safety at the edge
+async def test_stale_attitude_freezes_adaptation_stops_setpoints_and_asks_hold(vehicle_cfg, warm_controller):
+    rig = Rig(vehicle_cfg, warm_controller, lockstep_timeout_s=0.5, lockstep=False, attitude_timeout_s=0.3,
+              position_timeout_s=0.3)
+    await rig.fly_to_hover()
+    rig.polling = False  # the autopilot goes silent
+    await rig.until(lambda: rig.core.safety_hold, "safety hold")
+    assert rig.ctrl.S[L.S_FROZEN] == 1.0
+    assert rig.mode_commands()[-1] == (PX4_MAIN_AUTO, PX4_AUTO_LOITER)
+    n_sp = len(rig.companion_sent("SET_ACTUATOR_CONTROL_TARGET"))
+    rig.polling = True  # telemetry is back: still no motor commands (latched)
+    await rig.until(lambda: rig.sitl.custom_mode == PX4_MODE_HOLD, "autopilot in HOLD")
+    t = rig.sitl.t_s
+    await rig.until(lambda: rig.sitl.t_s > t + 1.0, "1 s more")
+    assert len(rig.companion_sent("SET_ACTUATOR_CONTROL_TARGET")) == n_sp
+    assert rig.sitl.plant.truth().pos_ned_m[2] < -1.0  # the autopilot's hold controller flies it
+    res = await rig.stop()
+    assert res.safety_hold and res.exit_status == 3
+
+
+async def test_stale_position_on_message_time(vehicle_cfg, warm_controller):
+    rig = Rig(vehicle_cfg, warm_controller, position_timeout_s=0.2)
+    await rig.fly_to_hover()
+    rig.sitl._streams["LOCAL_POSITION_NED"].interval_steps = 0  # position stops, attitude goes on
+    t_cut = rig.sitl.t_s
+    await rig.until(lambda: rig.core.safety_hold, "safety hold")
+    assert rig.core.latest_time_s - t_cut == pytest.approx(0.2, abs=0.05)  # decided on message time
+    assert "older than attitude" in " ".join(rig.messages)
+    assert rig.mode_commands()[-1] == (PX4_MAIN_AUTO, PX4_AUTO_LOITER)
+    await rig.stop()
+
+
+async def test_non_finite_and_out_of_range_telemetry_rejected_and_counted(vehicle_cfg, warm_controller):
+    rig = Rig(vehicle_cfg, warm_controller)
+    await rig.fly_to_hover()
+    rig.polling = False
+    await asyncio.sleep(0.05)
+    t_ms = int(rig.core.latest_time_s * 1000)
+    n_sp = len(rig.companion_sent("SET_ACTUATOR_CONTROL_TARGET"))
+    last = rig.companion_sent("SET_ACTUATOR_CONTROL_TARGET")[-1]
+    nan = float("nan")
+    rig.feed_as(M.MAVLink_attitude_quaternion_message(t_ms + 1, nan, 0, 0, 0, 0, 0, 0, [0] * 4))
+    rig.feed_as(M.MAVLink_attitude_quaternion_message(t_ms + 2, 2.0, 0, 0, 0, 0, 0, 0, [0] * 4))
+    rig.feed_as(M.MAVLink_attitude_quaternion_message(t_ms + 3, 1.0, 0, 0, 0, 100.0, 0, 0, [0] * 4))
+    rig.feed_as(M.MAVLink_local_position_ned_message(t_ms + 3, float("inf"), 0, -2, 0, 0, 0))
+    rig.feed_as(M.MAVLink_local_position_ned_message(t_ms + 4, 0, 0, -2, 500.0, 0, 0))
+    await rig.until(lambda: rig.core.counters["rejected_range"] >= 3, "rejections")
+    c = rig.core.counters
+    assert c["rejected_nonfinite"] == 2 and c["rejected_range"] == 3
+    # rejected attitude samples are answered with the previous command (keeps a lockstep peer going)
+    sps = rig.companion_sent("SET_ACTUATOR_CONTROL_TARGET")[n_sp:]
+    assert [m.time_usec // 1000 for m in sps] == [t_ms + 1, t_ms + 2, t_ms + 3]
+    assert all(list(m.controls[:4]) == list(last.controls[:4]) for m in sps)
+    assert np.all(np.isfinite(rig.ctrl.S))  # nothing non-finite reached the controller
+    rig.polling = True
+    await rig.stop()
+
+
+async def test_messages_from_other_systems_and_components_are_ignored(vehicle_cfg, warm_controller):
+    rig = Rig(vehicle_cfg, warm_controller)
+    await rig.fly_to_hover()
+    rig.polling = False
+    await asyncio.sleep(0.05)
+    t_ms = int(rig.core.latest_time_s * 1000)
+    n_sp = len(rig.companion_sent("SET_ACTUATOR_CONTROL_TARGET"))
+    before = rig.core.counters["ignored_foreign"]
+    att = M.MAVLink_attitude_quaternion_message(t_ms + 10, 1, 0, 0, 0, 0, 0, 0, [0] * 4)
+    rig.feed_as(att, system=2, component=1)     # another vehicle
+    rig.feed_as(att, system=1, component=42)    # another component of ours
+    rig.feed_as(M.MAVLink_heartbeat_message(M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_PX4, 0, 0, 3, 3),
+                system=2, component=1)
+    rig.feed_as(M.MAVLink_command_ack_message(M.MAV_CMD_DO_SET_MODE, 0, 0, 0, 200, 191))  # not for us
+    await rig.until(lambda: rig.core.counters["ignored_foreign"] >= before + 3, "ignored")
+    assert len(rig.companion_sent("SET_ACTUATOR_CONTROL_TARGET")) == n_sp
+    assert rig.core.target_system == 1 and rig.core.latest_time_s * 1000 == t_ms
+    assert rig.core.counters["ack_not_for_us"] == 1
+    rig.polling = True
+    await rig.stop()
+
+
+async def test_autopilot_leaving_offboard_is_noticed_and_logged(vehicle_cfg, warm_controller):
+    rig = Rig(vehicle_cfg, warm_controller)
+    await rig.fly_to_hover()
+    rig.sitl._set_mode(PX4_MODE_HOLD, "test: pilot took over")
+    await rig.until(lambda: rig.core.counters["offboard_left"] == 1, "offboard left noticed")
+    await rig.until(lambda: rig.core._paused, "paused")
+    assert rig.ctrl.S[L.S_FROZEN] == 1.0
+    assert any("left OFFBOARD" in m for m in rig.messages)
+    assert not rig.core.safety_hold  # not a safety event: the stream goes on so OFFBOARD can resume
+    rig.sitl._set_mode(PX4_MODE_OFFBOARD, "test: back")
+    await rig.until(lambda: not rig.core._paused, "resumed")
+    assert rig.ctrl.S[L.S_FROZEN] == 0.0
+    await rig.stop()
+
+
+# --------------------------------------------------------------------------- handshake failures
+async def test_no_autopilot_is_a_connection_timeout(warm_controller):
+    a, b = memory_pair()
+    core = CompanionCore(warm_controller, RuntimeConfig(connect_timeout_s=0.3), say=lambda s: None)
+    with pytest.raises(ConnectionTimeout):
+        await asyncio.wait_for(Companion(b, core).run(), WAIT_S)
+
+
+async def test_offboard_refused_is_retried_then_a_typed_error(vehicle_cfg, warm_controller):
+    rig = Rig(vehicle_cfg, warm_controller, command_retries=3)
+    rig.sitl._cmd_do_set_mode = lambda p: (M.MAV_RESULT_DENIED, [])  # this autopilot never agrees
+    await rig.start()
+    with pytest.raises(CommandFailed) as err:
+        await asyncio.wait_for(rig.task, WAIT_S)
+    assert err.value.command == M.MAV_CMD_DO_SET_MODE and err.value.result == M.MAV_RESULT_DENIED
+    assert len(rig.mode_commands()) == 3
+    rig._driver.cancel()
+    assert not rig.sitl.armed
+
+
+async def test_unanswered_arm_times_out_with_a_typed_error(vehicle_cfg, warm_controller):
+    rig = Rig(vehicle_cfg, warm_controller, command_timeout_s=0.1, command_retries=3, lockstep=False)
+    rig.link.drop = lambda m: m.get_type() == "COMMAND_LONG" and m.command == M.MAV_CMD_COMPONENT_ARM_DISARM
+    await rig.start()
+    with pytest.raises(CommandTimeout):
+        await asyncio.wait_for(rig.task, WAIT_S)
+    arms = [m for m in rig.companion_sent("COMMAND_LONG") if m.command == M.MAV_CMD_COMPONENT_ARM_DISARM]
+    assert len(arms) == 3 and [m.confirmation for m in arms] == [0, 1, 2]
+    rig._driver.cancel()
+
+
+async def test_autopilot_clock_reset_in_flight_is_a_safety_hold(vehicle_cfg, warm_controller):
+    rig = Rig(vehicle_cfg, warm_controller)
+    await rig.fly_to_hover()
+    rig.polling = False
+    await asyncio.sleep(0.05)
+    rig.feed_as(M.MAVLink_attitude_quaternion_message(100, 1, 0, 0, 0, 0, 0, 0, [0] * 4))  # t = 0.1 s
+    await rig.until(lambda: rig.core.safety_hold, "safety hold")
+    assert rig.core.counters["time_resets"] == 1
+    rig.polling = True
+    await rig.stop()
