@@ -83,10 +83,27 @@ def _event_times(sc) -> list[float]:
 
 
 # --------------------------------------------------------------- commands
+def _check_output_paths(log: str | None = None, plot_dir: str | None = None) -> None:
+    """Fail before flying, not after, when an output cannot be written."""
+    try:
+        if log:
+            p = Path(log)
+            if p.suffix not in (".csv", ".npz"):
+                raise CliError(f"{log}: the log must end in .csv or .npz")
+            p.parent.mkdir(parents=True, exist_ok=True)
+            with p.open("a"):
+                pass
+        if plot_dir:
+            Path(plot_dir).mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise CliError(f"cannot write {exc.filename}: {exc.strerror}") from None
+
+
 def cmd_sim(args) -> int:
     from .sim.plot import plot_flight
     from .sim.runner import result_json, simulate
 
+    _check_output_paths(args.log, args.plot)
     sc, cfg = _load(args.scenario, args.config, args.parametrisation, args.seed)
     res = simulate(sc, args.controller, cfg, duration_s=args.duration)
     j = result_json(res)
@@ -168,6 +185,7 @@ def cmd_compare(args) -> int:
     from .sim.plot import plot_compare
 
     adaptive = tuple(args.adaptive) if args.adaptive else DEFAULT_ADAPTIVE
+    _check_output_paths(plot_dir=args.plot)
     out, results, sc = compare(args.scenario, adaptive, args.config, args.parametrisation, args.seed,
                                args.duration)
     if args.json:
@@ -198,6 +216,7 @@ def cmd_plot(args) -> int:
     missing = [c for c in ("t_s", "pos_n", "ref_n") if c not in log.columns]
     if missing:
         raise CliError(f"{path}: not a pmrac-mav flight log (missing columns {', '.join(missing)})")
+    _check_output_paths(plot_dir=args.out)
     for f in plot_flight(log, args.out):
         print(f)
     return EXIT_OK
@@ -269,6 +288,9 @@ def main(argv=None) -> int:
     except ValueError as exc:  # e.g. ControllerError: a controller that cannot be built
         print(f"pmrac-mav: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
+    except OSError as exc:  # an output that became unwritable mid-run, a vanished input file
+        print(f"pmrac-mav: error: {exc}", file=sys.stderr)
+        return EXIT_FAIL
     except KeyboardInterrupt:
         print("pmrac-mav: interrupted", file=sys.stderr)
         return 130

@@ -113,3 +113,17 @@ def test_console_script_help():
     out = subprocess.run([sys.executable, "-m", "pmrac_mav.cli", "sim", "--help"], capture_output=True,
                          text=True, timeout=120)
     assert out.returncode == 0 and "--controller" in out.stdout
+
+
+@pytest.mark.parametrize("extra,needle", [
+    (["--duration", "-5"], "duration must be > 0"),
+    (["--duration", "nan"], "duration must be > 0"),
+    (["--seed", "-1"], "--seed must be >= 0"),
+    (["--log", "/proc/no/such/dir/x.csv"], "cannot write"),
+    (["--log", "flight.txt"], "must end in .csv or .npz"),
+    (["--plot", "/proc/no/such/dir"], "cannot write"),
+])
+def test_bad_arguments_are_one_line_errors_before_flying(capsys, extra, needle):
+    assert main(["sim", "configs/scenarios/hover.toml", *extra]) == 2
+    err = capsys.readouterr().err
+    assert needle in err and err.count("\n") == 1 and "Traceback" not in err
