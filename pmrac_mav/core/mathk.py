@@ -106,6 +106,16 @@ def bodyz_to_attitude(bx, by, bz, yaw):
 
 
 @kernel
+def quat_to_euler(w, x, y, z):
+    """ZYX Euler angles (roll, pitch, yaw) in rad of a unit quaternion (FRD -> NED)."""
+    roll = math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
+    s = 2.0 * (w * y - z * x)
+    pitch = math.asin(-1.0 if s < -1.0 else (1.0 if s > 1.0 else s))
+    yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+    return roll, pitch, yaw
+
+
+@kernel
 def clamp(x, lo, hi):
     if x < lo:
         return lo

@@ -8,12 +8,12 @@ Both load back with :meth:`FlightLog.load`.
 from __future__ import annotations
 
 import json
-import math
 from pathlib import Path
 
 import numpy as np
 
 from ..core import layout as L
+from ..core.mathk import quat_to_euler
 from ..jit import kernel
 
 
@@ -53,10 +53,7 @@ def log_row(r, t, x, lam, S, ref_pos, wind_ned):
         r[1 + j] = x[j]
         r[4 + j] = ref_pos[j]
         r[7 + j] = x[3 + j]
-    w, qx, qy, qz = x[6], x[7], x[8], x[9]
-    r[10] = math.atan2(2.0 * (w * qx + qy * qz), 1.0 - 2.0 * (qx * qx + qy * qy))
-    r[11] = math.asin(max(-1.0, min(1.0, 2.0 * (w * qy - qz * qx))))
-    r[12] = math.atan2(2.0 * (w * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
+    r[10], r[11], r[12] = quat_to_euler(x[6], x[7], x[8], x[9])
     for i in range(4):
         r[13 + i] = S[L.S_U + i]
         r[17 + i] = lam[i] * x[13 + i]
