@@ -97,7 +97,6 @@ def build_parameters(vehicle: VehicleConfig, config: ControllerConfig, architect
     lo, hi = eff.entry_bounds(basis.V_M, ad.lambda_min, ad.lambda_max)
     put(L.P_MM_LO, lo)
     put(L.P_MM_HI, hi)
-    put(L.P_R, np.ones(4))
     a, p = ad.attitude, ad.position
     put(L.P_KPRED_ATT, a.k_pred)
     put(L.P_KPRED_POS, p.k_pred)
@@ -141,7 +140,6 @@ def initial_state(P: np.ndarray) -> np.ndarray:
     S[L.S_LMM_SYM:L.S_LMM_SYM + 4] = P[L.P_BL:L.P_BL + 16].reshape(4, 4) @ np.ones(4)
     S[L.S_LTT:L.S_LTT + 4] = 0.5 * V_M.T @ np.ones(4)
     S[L.S_DINV:L.S_DINV + 4] = 1.0
-    # N for hover-level flight until the first inner samples arrive
     return S
 
 

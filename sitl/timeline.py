@@ -33,6 +33,10 @@ class TimelinePlayer:
     def last_event_s(self) -> float | None:
         return self.events[-1].t_s if self.events else None
 
+    def ramping(self, t: float) -> bool:
+        """True while an event's ramp is still running at ``t`` (re-apply every tick)."""
+        return t <= self._ramp_until + 1e-9
+
     @property
     def done(self) -> bool:
         return self._next >= len(self.events)

@@ -56,7 +56,6 @@ P_BLINV = _p("B_Linv", 16)
 P_F2D = _p("full2diag", 48)            # 4×12 least-squares map Λ_MM -> λ
 P_MM_LO = _p("mm_lo", 12)              # box of Λ_MM entries
 P_MM_HI = _p("mm_hi", 12)
-P_R = _p("r", 4)                       # Sherman–Morrison r = null / null[0]-scale (1 for quad-X)
 P_KPRED_ATT = _p("kpred_att", 3)
 P_KPRED_POS = _p("kpred_pos", 3)
 P_G_AP_ATT = _p("g_ap_att", 3)              # per axis
@@ -107,7 +106,6 @@ S_SLAG = _s("s_lag", 4)                # N, motor-lag model of the applied thrus
 S_SAVG = _s("s_avg", 4)                # N, applied thrust averaged over the last inner interval
 S_CMD = _s("cmd", 4)                   # normalised motor commands
 S_W_PREV = _s("w_prev", 3)             # rad/s, last measured rate
-S_F_ATT = _s("F_att", 3)               # forcing of the attitude predictor over the interval
 S_W_HAT = _s("w_hat", 3)               # attitude predictor state
 S_E_ATT = _s("e_att", 3)               # rad/s, attitude predictor error
 S_TH_AP_ATT = _s("th_ap_att", 3)

@@ -176,7 +176,7 @@ def simulate(scenario: ScenarioConfig, architecture: str = "baseline",
     crash_code = 0
     while k <= n_ticks:
         timeline.apply(plant, k * dt_inner)
-        ramping = k * dt_inner <= timeline._ramp_until + 1e-9
+        ramping = timeline.ramping(k * dt_inner)
         nxt = [et for et in event_ticks if et > k]
         k_end = min(n_ticks + 1, k + 1 if ramping else (min(nxt) if nxt else n_ticks + 1))
         while True:
