@@ -25,9 +25,12 @@ as PX4 does it:
   1..4, normalised 0..1, NaN = stopped) drives the motors only when armed and
   in OFFBOARD; OFFBOARD (mode or arming in it) is refused without a recent
   setpoint stream (> 2 Hz for :data:`OFFBOARD_MIN_STREAM_S`); when setpoints
-  stop for ``COM_OF_LOSS_T`` the built-in controller
-  (:mod:`sitl.hold_controller`) takes over: HOLD (``COM_OBL_ACT`` = 1, the
-  default) for ``SIM_OBL_HOLD_T`` seconds, then LAND, touchdown, disarm.
+  stop, the motors are never left at the last command: after
+  ``SIM_ACT_LOSS_T`` (0.1 s) the built-in controller (:mod:`sitl.hold_controller`)
+  holds the position (direct motor commands held open loop would tip the
+  vehicle over within the second PX4 waits), and after ``COM_OF_LOSS_T`` the
+  mode switches: HOLD (``COM_OBL_ACT`` = 1, the default) for
+  ``SIM_OBL_HOLD_T`` seconds, then LAND, touchdown, disarm.
   The built-in controller also flies HOLD, LAND and TAKEOFF when commanded;
   the RC modes (POSCTL, ALTCTL, STABILIZED, MANUAL) are accepted and flown as
   a position hold, since there is no RC.
@@ -35,7 +38,12 @@ as PX4 does it:
   companion's NAMED_VALUE_FLOAT / DEBUG_FLOAT_ARRAY / STATUSTEXT to the other
   links (so a ground station's tlog records the adaptive estimates).
 - A scenario timeline (rotor efficiency, motor off/on, wind, gusts,
-  payload) played on the simulated clock, from the first arming by default.
+  payload) played on the simulated clock, by default from the first
+  position sample after the first arming (the instant the companion's
+  reference starts, so scenario time is the in-process simulator's time).
+- ``EXTENDED_SYS_STATE`` also goes out whenever the landed state changes,
+  ahead of that instant's samples; ON_GROUND means the ground holds the
+  vehicle (the plant's resting flag, the in-process simulator's "landed").
 
 Efficiency of rotor i seen by the plant:
 ``lambda_i = SIM_MOTi_EFF x (SIM_ENGINE_MUL if bit i-1 of SIM_ENGINE_FAIL) x (0 if failed OFF)``,
@@ -70,7 +78,7 @@ import numpy as np
 from pmrac_mav.model.effectiveness import command_to_thrust, thrust_to_command
 from pmrac_mav.runtime.inject import horizontal_wind
 from pmrac_mav.runtime.transport import (
-    AUTOPILOT_COMPONENT_ID, PX4_AUTO_LAND, PX4_AUTO_LOITER, PX4_AUTO_READY, PX4_AUTO_RTL,
+    FAST_SETPOINT_IDS, FastCodec, _info as _msg_info, attach_codec, AUTOPILOT_COMPONENT_ID, PX4_AUTO_LAND, PX4_AUTO_LOITER, PX4_AUTO_READY, PX4_AUTO_RTL,
     PX4_AUTO_TAKEOFF, PX4_MAIN_ALTCTL, PX4_MAIN_AUTO, PX4_MAIN_MANUAL, PX4_MAIN_OFFBOARD,
     PX4_MAIN_POSCTL, PX4_MAIN_STABILIZED, PX4_MODE_HOLD, PX4_MODE_LAND, PX4_MODE_OFFBOARD,
     PX4_MODE_TAKEOFF, connection_fd, decode_param_int, encode_param_int, mavlink, open_mavlink,
@@ -78,6 +86,8 @@ from pmrac_mav.runtime.transport import (
 )
 
 from .clock import LockstepClock, RealTimeClock
+from .dynamics import CRASH_REASONS, W_IMPACT_MAX, crash_check
+from .plant import advance
 from .hold_controller import LAND_SPEED_M_S, TAKEOFF_SPEED_M_S, HoldController
 from .timeline import TimelinePlayer
 from .wind import wind_from_speed_dir
@@ -182,6 +192,9 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
     ParamSpec("SYS_FAILURE_EN", "INT32", 1, 0, 1, "",
               "PX4: allow MAV_CMD_INJECT_FAILURE (PX4 default 0; this simulator defaults to 1)"),
     ParamSpec("MAV_SYS_ID", "INT32", 1, 1, 250, "", "PX4: MAVLink system id (read only here)"),
+    ParamSpec("SIM_ACT_LOSS_T", "REAL32", 0.1, 0.0, 60.0, "s",
+              "SITL: in OFFBOARD, motor setpoints older than this are replaced by the built-in controller "
+              "(holding position) until they resume or COM_OF_LOSS_T switches to HOLD (0: hold the last one)"),
     ParamSpec("SIM_OBL_HOLD_T", "REAL32", 5.0, 0.0, 3600.0, "s",
               "SITL: after an offboard loss, hold this long before landing (0: hold until disarmed)"),
     ParamSpec("SIM_ENGINE_FAIL", "INT32", 0, 0, 15, "",
@@ -287,6 +300,7 @@ class Link:
     def __init__(self, url: str, system_id: int, component_id: int):
         self.url = url
         self.conn = open_mavlink(url, source_system=system_id, source_component=component_id)
+        self.codec = attach_codec(self.conn, FAST_SETPOINT_IDS)  # struct-level framing (transport.FastCodec)
         self.closed = False
 
     @property
@@ -295,7 +309,12 @@ class Link:
 
     def send(self, msg) -> None:
         if not self.closed:
-            self.conn.write(msg.pack(self.conn.mav))
+            self.conn.write(self.codec.pack(msg))
+
+    def send_values(self, info, values) -> None:
+        """Send a message given as its wire-order values (the per-sample fast path)."""
+        if not self.closed:
+            self.conn.write(self.codec.pack_values(info, values))
 
     def write(self, raw: bytes) -> None:
         if not self.closed:
@@ -334,10 +353,15 @@ class MemoryLink:
         self.inbox: collections.deque = collections.deque()
         self.outbox: collections.deque = collections.deque()
         self.closed = False
+        self.codec = FastCodec(self.mav)
 
     def send(self, msg) -> None:
         if not self.closed:
             self.write(msg.pack(self.mav))
+
+    def send_values(self, info, values) -> None:
+        if not self.closed:
+            self.write(self.codec.pack_values(info, values))
 
     def write(self, raw: bytes) -> None:
         self.outbox.extend(m for m in (self._parser.parse_buffer(bytearray(raw)) or [])
@@ -456,6 +480,7 @@ class MavlinkVehicle:
         self.motor_cmd = np.zeros(4)          # normalised command actually applied (0 = stopped)
         self._thrust_cmd = np.zeros(4)
         self._auto_next_step = 0
+        self._act_stale = False   # OFFBOARD, motor setpoints older than SIM_ACT_LOSS_T: built-in control
         self._auto_target = np.zeros(3)
         self._auto_yaw = 0.0
         self._idle_on_ground = True
@@ -475,6 +500,9 @@ class MavlinkVehicle:
         self.timeline = TimelinePlayer(events, self.vehicle)
         self._timeline_target = _TimelineTarget(self)
         self._timeline_zero: float | None = 0.0 if self.opt.timeline_start == "boot" else None
+        self._timeline_start: float | None = self._timeline_zero
+        """Plant time of scenario t = 0 (before the delay): boot, or the first position sample
+        emitted after the first arming (see :meth:`_timeline_origin_s`)."""
         self._broadcast_t = -math.inf
         # bookkeeping
         self._wall_hb = -math.inf
@@ -489,6 +517,10 @@ class MavlinkVehicle:
         self.answer_latency_s: collections.deque = collections.deque(maxlen=1_000_000)
         self._sample_sent_perf = 0.0
         self._t_rx = 0.0
+        self._streams_next: int | None = None   # earliest next_step of the streams (None: recompute)
+        self._meas_step = -1
+        self._meas_cache: tuple = ([], [])
+        self._zero3 = np.zeros(3)
         self._apply_efficiency()
         self._apply_wind()
         self._broadcast_values = dict(self.params.values)
@@ -590,14 +622,14 @@ class MavlinkVehicle:
     def _next_boundary_step(self) -> int:
         s = self.plant.step_count
         nxt = s + self._chunk_steps
-        for st in self._ordered:
-            if st.interval_steps and st.next_step < nxt:
-                nxt = st.next_step
-        if self.armed and self.custom_mode != PX4_MODE_OFFBOARD and self._auto_next_step < nxt:
+        due = self._streams_due()
+        if due is not None and due < nxt:
+            nxt = due
+        if self.armed and (self.custom_mode != PX4_MODE_OFFBOARD or self._act_stale) and self._auto_next_step < nxt:
             nxt = self._auto_next_step
         if self._log_writer is not None and self._log_next_step < nxt:
             nxt = self._log_next_step
-        if not self.timeline.done and self._timeline_zero is not None:
+        if not self.timeline.done and self._timeline_start is not None:
             t_ev = self._timeline_origin_s() + self.timeline.events[len(self.timeline.applied)].t_s
             nxt = min(nxt, int(math.ceil(t_ev / self._dt - 1e-9)))
         return max(nxt, s + 1) if self._boundary_done else max(nxt, s)
@@ -613,29 +645,74 @@ class MavlinkVehicle:
             nxt = self._next_boundary_step()
             if nxt * self._dt > limit + 1e-9:
                 return
-            self.plant.step(self._thrust_cmd, nxt - self.plant.step_count)
+            self._plant_step(nxt - self.plant.step_count)
             self._boundary_done = False
+
+    def _streams_due(self) -> int | None:
+        """The earliest ``next_step`` of the active streams (cached until streams change)."""
+        if self._streams_next is None:
+            self._streams_next = min((st.next_step for st in self._ordered if st.interval_steps), default=None)
+        return self._streams_next
+
+    def _plant_step(self, n: int) -> None:
+        """``Plant.step`` holding the current thrust command, without its per-call argument checks
+        (the command is always finite and clipped here): the compiled ``advance`` directly."""
+        p = self.plant
+        w = p.wind
+        while n > 0:
+            w.ensure_noise(n)
+            row0 = int(w.noise_idx[0])
+            k = min(n, w.noise.shape[0] - row0)
+            p.contact = int(advance(p.x, p.cmd, p.lam, p.lam_target, p.lam_rate, w.state, w.prm, w.noise, row0,
+                                    w.wind_ned, p.force_ext_ned, p.torque_ext_frd, p.prm, p.work, p.step_count,
+                                    p.dt_s, k, p.sensors.hist_t, p.sensors.hist_x, p.sensors.hist_head,
+                                    p.accel_frd))
+            w.noise_idx[0] = row0 + k
+            p.step_count += k
+            n -= k
 
     def _boundary(self, wall: float) -> bool:
         """Everything due at the current instant; True if an attitude sample went out."""
         t = self.plant.t_s
         step = self.plant.step_count
+        if self._timeline_start is None and self._timeline_zero is not None:
+            self._start_timeline_if_due(t, step)
         self._timeline(t)
         self._check_offboard(t)
         self._check_crash()
-        if self.armed and self.custom_mode != PX4_MODE_OFFBOARD and step >= self._auto_next_step:
+        if self.armed and (self.custom_mode != PX4_MODE_OFFBOARD or self._act_stale) and step >= self._auto_next_step:
             self._auto_control(t)
             self._auto_next_step = step + self._auto_steps
         if self._log_writer is not None and step >= self._log_next_step:
             self._log_truth(t)
             self._log_next_step = step + self._log_steps
+        landed = self._update_landed_state()
+        if landed != self.landed_state:  # on change, ahead of the samples of this instant
+            self.landed_state = landed
+            self._send_all(M.MAVLink_extended_sys_state_message(M.MAV_VTOL_STATE_UNDEFINED, landed))
         sample = False
-        for st in self._ordered:
-            if st.interval_steps and step >= st.next_step:
-                self._send_all(self._build(st.name))
-                st.next_step = (step // st.interval_steps + 1) * st.interval_steps
-                if st.name == "ATTITUDE_QUATERNION":
-                    sample = True
+        due = self._streams_due()
+        if due is not None and step >= due:
+            for st in self._ordered:
+                if st.interval_steps and step >= st.next_step:
+                    fast = _FAST_STREAMS.get(st.name)
+                    if fast is not None:
+                        vals = self._values(st.name)
+                        msg = None
+                        for link in self.links:
+                            send_values = getattr(link, "send_values", None)
+                            if send_values is not None:
+                                send_values(fast, vals)
+                            else:  # a link without the fast path gets the message object
+                                if msg is None:
+                                    msg = self._build(st.name)
+                                link.send(msg)
+                    else:
+                        self._send_all(self._build(st.name))
+                    st.next_step = (step // st.interval_steps + 1) * st.interval_steps
+                    if st.name == "ATTITUDE_QUATERNION":
+                        sample = True
+            self._streams_next = None
         if sample:
             self._awaited_us = int(round(t * 1e6))
             self._sample_sent_perf = time.perf_counter()
@@ -655,6 +732,18 @@ class MavlinkVehicle:
         self.motor_cmd[:] = c
         v = self.vehicle
         self._thrust_cmd[:] = command_to_thrust(c, v.thrust_max_n, v.thrust_curve_factor)
+        self.plant.cmd[:] = self._thrust_cmd
+
+    def _set_motor_cmd_list(self, cmd) -> None:
+        """:meth:`_set_motor_cmd` for 4 Python floats (the setpoint path; same arithmetic as
+        :func:`command_to_thrust`, element by element)."""
+        v = self.vehicle
+        tmax, f = v.thrust_max_n, v.thrust_curve_factor
+        c = [min(max(x, 0.0), 1.0) if x == x and abs(x) != math.inf else 0.0 for x in cmd]
+        self.motor_cmd[:] = c
+        thrust = [tmax * (f * x * x + (1.0 - f) * x) for x in c]
+        self._thrust_cmd[:] = thrust
+        self.plant.cmd[:] = thrust
 
     def _apply_efficiency(self) -> None:
         p = self.params
@@ -700,6 +789,10 @@ class MavlinkVehicle:
 
     def _enter_auto(self) -> None:
         """Capture the hold point (current position and heading) for the built-in controller."""
+        if self._act_stale and self.custom_mode in (PX4_MODE_HOLD, PX4_MODE_LAND):
+            self._act_stale = False  # the built-in controller already flies: keep its hold point and state
+            return
+        self._act_stale = False
         m = self.plant.measure()
         self._auto_target = m.pos_ned_m.copy()
         self._auto_yaw = _euler(m.q_wxyz)[2]
@@ -720,6 +813,13 @@ class MavlinkVehicle:
 
     def _check_offboard(self, t: float) -> None:
         if self.custom_mode == PX4_MODE_OFFBOARD:
+            act_t = self.params["SIM_ACT_LOSS_T"]
+            if (self.armed and not self._act_stale and act_t > 0.0 and self._last_sp_t is not None
+                    and t - self._last_sp_t > act_t):
+                self._enter_auto()  # motor setpoints stale: stabilise here, do not hold the last command
+                self._act_stale = True
+                self.stats["actuator_stale"] += 1
+                self._status(M.MAV_SEVERITY_WARNING, f"motor setpoints stale for > {act_t:g} s: stabilising")
             if self._last_sp_t is None or t - self._last_sp_t > self.params["COM_OF_LOSS_T"]:
                 self.stats["offboard_losses"] += 1
                 act = self.params["COM_OBL_ACT"]
@@ -777,21 +877,31 @@ class MavlinkVehicle:
             return
         self.armed = False
         self.failsafe = False
+        self._act_stale = False
         self._set_motor_cmd(np.zeros(4))
         self._status(M.MAV_SEVERITY_INFO, f"disarmed ({reason})")
 
     def _check_crash(self) -> None:
-        reason = self.plant.check_crash(None, max_tilt_rad=self.opt.max_tilt_rad,
-                                        max_touchdown_speed_m_s=self.opt.max_touchdown_speed_m_s)
+        """``Plant.check_crash(None, ...)`` with the compiled check called directly (every instant)."""
+        p = self.plant
+        code = int(crash_check(p.x, p.prm, self._zero3, self.opt.max_tilt_rad, math.inf,
+                               self.opt.max_touchdown_speed_m_s, float(p.work[W_IMPACT_MAX])))
+        p.work[W_IMPACT_MAX] = 0.0
+        if code != 0 and not p.crashed:
+            p.crashed = True
+            p.crash_reason = CRASH_REASONS[code]
+        reason = p.crash_reason if p.crashed else None
         if reason is not None and not self.crash_reported:
             self.crash_reported = True
             self._status(M.MAV_SEVERITY_EMERGENCY, f"crash: {reason}")
             self._disarm("crash")
 
     def _update_landed_state(self) -> int:
-        main, sub = px4_mode(self.custom_mode)
-        if self.plant.on_ground:
+        """ON_GROUND while the ground holds the vehicle (the plant's resting flag, which is
+        also what the in-process simulator gives the controller as "landed")."""
+        if self.plant.resting:
             return M.MAV_LANDED_STATE_ON_GROUND
+        main, sub = px4_mode(self.custom_mode)
         if self.armed and main == PX4_MAIN_AUTO and sub == PX4_AUTO_LAND:
             return M.MAV_LANDED_STATE_LANDING
         if self.armed and self.custom_mode == PX4_MODE_TAKEOFF:
@@ -800,11 +910,33 @@ class MavlinkVehicle:
 
     # ------------------------------------------------------------------ timeline
     def _timeline_origin_s(self) -> float:
-        """Plant time of timeline t = 0 (first arming or boot, plus the configured delay)."""
-        return (self._timeline_zero or 0.0) + self.opt.timeline_delay_s
+        """Plant time of timeline t = 0, plus the configured delay.
+
+        ``timeline_start = "boot"``: plant t = 0. ``"arm"``: the first
+        LOCAL_POSITION_NED emitted after the first arming (ATTITUDE_QUATERNION if
+        that stream is off). The samples of that instant are the first a
+        controller can answer armed (the ARM acknowledgement follows the samples
+        of the instant it was handled at), and the companion starts its reference
+        there too (:mod:`pmrac_mav.runtime.companion`), so scenario time, the
+        reference and the in-process simulator's t = 0 coincide.
+        """
+        return (self._timeline_start or 0.0) + self.opt.timeline_delay_s
+
+    @property
+    def timeline_start_s(self) -> float | None:
+        """Plant time of scenario t = 0 (None until it is known); the delay not included."""
+        return self._timeline_start
+
+    def _start_timeline_if_due(self, t: float, step: int) -> None:
+        st = self._streams["LOCAL_POSITION_NED"]
+        if not st.interval_steps:
+            st = self._streams["ATTITUDE_QUATERNION"]
+        if not st.interval_steps or step >= st.next_step:
+            self._timeline_start = t
+            self.log(f"t={t:8.3f} s  scenario timeline t = 0 (first position sample after arming)")
 
     def _timeline(self, t: float) -> None:
-        if self._timeline_zero is None or not self.timeline.events:
+        if self._timeline_start is None or not self.timeline.events:
             return
         new = self.timeline.apply(self._timeline_target, t - self._timeline_origin_s())
         for ev in new:
@@ -860,7 +992,10 @@ class MavlinkVehicle:
             self.stats["sp_wrong_group"] += 1
             return
         if self.armed and self.custom_mode == PX4_MODE_OFFBOARD:
-            self._set_motor_cmd(np.array(msg.controls[0:4], dtype=float))
+            if self._act_stale:
+                self._act_stale = False
+                self._status(M.MAV_SEVERITY_INFO, "motor setpoints resumed")
+            self._set_motor_cmd_list(msg.controls[0:4])
             self.stats["sp_applied"] += 1
         else:
             self.stats["sp_ignored"] += 1
@@ -916,6 +1051,7 @@ class MavlinkVehicle:
         if st.interval_steps:
             step = self.plant.step_count
             st.next_step = (step // st.interval_steps + 1) * st.interval_steps
+        self._streams_next = None
         return M.MAV_RESULT_ACCEPTED, []
 
     def _cmd_get_message_interval(self, p):
@@ -1103,6 +1239,33 @@ class MavlinkVehicle:
         return M.MAVLink_autopilot_version_message(CAPABILITIES, FLIGHT_SW_VERSION, 0, 0, 0, [0] * 8, [0] * 8,
                                                    [0] * 8, 0, 0, 0x504D524143 + self.opt.system_id)
 
+    def _meas(self) -> tuple[list, list]:
+        """Sensor outputs at the current instant as float lists (measurement (13,), specific
+        force (3,)); computed once per instant (sampling again at the same time is idempotent)."""
+        step = self.plant.step_count
+        if self._meas_step != step:
+            m13, acc = self.plant.sensors.latest(self.plant.t_s)
+            self._meas_cache = (m13.tolist(), acc.tolist())
+            self._meas_step = step
+        return self._meas_cache
+
+    def _values(self, name: str) -> tuple:
+        """Wire-order payload values of a per-sample stream (see ``_FAST_STREAMS``): the same
+        fields as :meth:`_build`, without building a pymavlink message."""
+        t = self.plant.t_s
+        ms = int(round(t * 1000.0))
+        m, a = self._meas()
+        if name == "ATTITUDE_QUATERNION":
+            return (ms, m[6], m[7], m[8], m[9], m[10], m[11], m[12], 0.0, 0.0, 0.0, 0.0)
+        if name == "LOCAL_POSITION_NED":
+            return (ms, m[0], m[1], m[2], m[3], m[4], m[5])
+        if name == "ATTITUDE":
+            r, pch, y = _euler(m[6:10])
+            return (ms, r, pch, y, m[10], m[11], m[12])
+        # HIGHRES_IMU
+        return (int(round(t * 1e6)), a[0], a[1], a[2], m[10], m[11], m[12], 0.0, 0.0, 0.0, 1013.25, 0.0,
+                -m[2], 20.0, 0b111111, 0)
+
     def _build(self, name: str):
         t = self.plant.t_s
         ms = int(round(t * 1000.0))
@@ -1157,6 +1320,7 @@ class MavlinkVehicle:
         row += [f"{v:.4f}" for v in self.motor_cmd]
         row += [f"{v:.4f}" for v in self.plant.applied_thrust_n]
         row += [f"{v:.3f}" for v in self.plant.wind.wind_ned]
+        row.append(f"{t - self._timeline_origin_s():.4f}" if self._timeline_start is not None else "nan")
         self._log_writer.writerow(row)
 
     def _flush_log(self, wall: float) -> None:
@@ -1168,10 +1332,16 @@ class MavlinkVehicle:
 TRUTH_LOG_COLUMNS = (["t_s", "armed", "mode", "pos_n_m", "pos_e_m", "pos_d_m", "vel_n_m_s", "vel_e_m_s",
                       "vel_d_m_s", "qw", "qx", "qy", "qz", "p_rad_s", "q_rad_s", "r_rad_s"]
                      + [f"lambda_{i}" for i in range(1, 5)] + [f"cmd_{i}" for i in range(1, 5)]
-                     + [f"thrust_{i}_n" for i in range(1, 5)] + ["wind_n_m_s", "wind_e_m_s", "wind_d_m_s"])
-"""Columns of the SITL's truth log (``--log``)."""
+                     + [f"thrust_{i}_n" for i in range(1, 5)] + ["wind_n_m_s", "wind_e_m_s", "wind_d_m_s"]
+                     + ["scenario_t_s"])
+"""Columns of the SITL's truth log (``--log``); ``scenario_t_s`` is the scenario timeline's time
+(NaN before it starts), i.e. the in-process simulator's ``t_s``."""
 
 _ID_TO_STREAM = {getattr(M, f"MAVLINK_MSG_ID_{name}"): name for name in DEFAULT_RATES_HZ}
+
+_FAST_STREAMS = {name: _msg_info(getattr(M, f"MAVLink_{name.lower()}_message"))
+                 for name in ("ATTITUDE_QUATERNION", "LOCAL_POSITION_NED", "ATTITUDE", "HIGHRES_IMU")}
+"""Streams sent from plain values (:meth:`MavlinkVehicle._values`) through the links' fast codec."""
 
 _COMMANDS = {  # MAV_CMD -> handler method (looked up on the instance)
     M.MAV_CMD_REQUEST_MESSAGE: "_cmd_request_message",

@@ -1,9 +1,10 @@
-"""Command-line entry points of the MAVLink layer: ``sitl``, ``run``, ``inject``, ``profile``.
+"""Command-line entry points of the MAVLink layer: ``sitl``, ``run``, ``inject``, ``profile``, ``fly``.
 
 :func:`add_subcommands` registers them on the ``pmrac-mav`` parser; each
 subparser sets ``func`` to a function ``(args) -> exit status`` that maps
 one-to-one onto the library (:mod:`sitl.mavlink_vehicle`,
-:mod:`pmrac_mav.runtime.companion`, :mod:`pmrac_mav.runtime.inject`).
+:mod:`pmrac_mav.runtime.companion`, :mod:`pmrac_mav.runtime.inject`,
+:mod:`pmrac_mav.runtime.fly`).
 
 Exit status: 0 success; 1 a runtime failure (no autopilot, a refused or
 unanswered command), printed as one line; bad input (files, values) raises
@@ -37,6 +38,16 @@ def default_vehicle_path() -> Path:
         if cand.is_file():
             return cand
     raise ValueError(f"default vehicle file {DEFAULT_VEHICLE_NAME} not found; pass --vehicle FILE")
+
+
+def peak_rss_mb() -> float | None:
+    """Peak resident memory of this process (MB), None where ``resource`` is unavailable."""
+    try:
+        import resource
+    except ImportError:
+        return None
+    kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return kb / 1024.0 if sys.platform != "darwin" else kb / (1024.0 * 1024.0)
 
 
 def _fail(cmd: str, exc: BaseException) -> int:
@@ -114,6 +125,12 @@ def cmd_sitl(args) -> int:
             signal.signal(sig, h)
         sitl.close()
         lat = sitl.answer_latency_ms()
+        if args.stats:
+            Path(args.stats).parent.mkdir(parents=True, exist_ok=True)
+            Path(args.stats).write_text(json.dumps({
+                "t_s": sitl.t_s, "timeline_start_s": sitl.timeline_start_s, "latency_ms": lat,
+                "lockstep_timeouts": getattr(sitl.clock, "timeouts", 0), "counters": dict(sitl.stats),
+                "crashed": bool(sitl.plant.crashed), "peak_rss_mb": peak_rss_mb()}, indent=1) + "\n")
         timeouts = f" ({sitl.clock.timeouts} lockstep timeouts)" if args.lockstep else ""
         say(f"stopped at t = {sitl.t_s:.3f} s{timeouts}"
             + (f"; attitude sample -> setpoint {lat['n']} answers, p50 {lat['p50']:.3f} ms p99 {lat['p99']:.3f} ms"
@@ -158,6 +175,7 @@ def _add_sitl(sub) -> None:
     p.add_argument("--actuator-group", type=int, default=0, help="SET_ACTUATOR_CONTROL_TARGET group accepted")
     p.add_argument("--log", metavar="FILE", help="truth log CSV (50 Hz of simulated time)")
     p.add_argument("--duration", type=float, default=0.0, metavar="S", help="stop after S s of simulated time")
+    p.add_argument("--stats", metavar="FILE", help="write counters, answer latency and peak memory as JSON at exit")
     p.add_argument("--quiet", action="store_true", help="no status lines on stderr")
     p.set_defaults(func=cmd_sitl)
 
@@ -187,7 +205,8 @@ def build_companion(args):
         ctrl_cfg = replace(ctrl_cfg, adaptive=replace(ctrl_cfg.adaptive, parametrisation=args.parametrisation))
     overrides = dict(
         system_id=args.system_id, target_system=args.target_system, arm=args.arm or None,
-        offboard=args.offboard or None, duration_s=args.duration, inner_hz=args.inner_hz,
+        offboard=args.offboard or None, duration_s=args.duration, flight_duration_s=args.flight_duration,
+        inner_hz=args.inner_hz,
         outer_hz=args.outer_hz, estimates_hz=args.estimates_hz, lockstep=args.lockstep or None,
         attitude_timeout_s=args.attitude_timeout, position_timeout_s=args.position_timeout,
         connect_timeout_s=args.connect_timeout, on_exit=args.on_exit, hover_alt_m=args.hover_alt,
@@ -231,7 +250,10 @@ def cmd_run(args) -> int:
     lat = result.latency_percentiles_ms()
     summary = {"reason": result.reason, "flew": result.flew, "safety_hold": result.safety_hold,
                "counters": dict(result.counters), "latency_ms": lat, "sim_span_s": result.sim_span_s,
-               "wall_span_s": result.wall_span_s, "realtime_factor": result.realtime_factor}
+               "wall_span_s": result.wall_span_s, "realtime_factor": result.realtime_factor,
+               "flight_sim_s": result.flight_sim_s, "flight_wall_s": result.flight_wall_s,
+               "flight_realtime_factor": result.flight_realtime_factor, "t0_s": result.t0_s,
+               "estimates_final": result.estimates, "peak_rss_mb": peak_rss_mb()}
     if args.stats:
         Path(args.stats).parent.mkdir(parents=True, exist_ok=True)
         Path(args.stats).write_text(json.dumps(summary, indent=1) + "\n")
@@ -269,6 +291,8 @@ def _add_run(sub) -> None:
     p.add_argument("--offboard", action="store_true", help="switch the autopilot to OFFBOARD after streaming")
     p.add_argument("--duration", type=float, metavar="S",
                    help="stop after S s of autopilot time from the first sample (default: until SIGINT/SIGTERM)")
+    p.add_argument("--flight-duration", type=float, metavar="S",
+                   help="stop after S s of reference (scenario) time from the start of the flight")
     p.add_argument("--on-exit", choices=("land", "hold", "none"), help="ask the autopilot to land (default), "
                    "hold or nothing when stopping")
     p.add_argument("--lockstep", action="store_true", help="the autopilot is a lockstep SITL: judge telemetry "
@@ -410,9 +434,51 @@ def _add_profile(sub) -> None:
     pl.set_defaults(func=cmd_profile_play)
 
 
+# --------------------------------------------------------------------------- fly
+def cmd_fly(args) -> int:
+    """SITL and companion as two processes over loopback UDP; fly the scenario; summary."""
+    from .fly import FlyError, fly, format_summary
+
+    try:
+        res = fly(args.scenario, controller=args.controller, lockstep=not args.realtime, log_dir=args.log_dir,
+                  duration_s=args.duration, seed=args.seed, perfect_sensors=args.perfect_sensors,
+                  gcs_url=args.gcs, say=_say("fly", args.quiet or args.json))
+    except (FlyError, OSError) as exc:
+        return _fail("fly", exc)
+    print(json.dumps(res.summary) if args.json else format_summary(res.summary), flush=True)
+    return EXIT_OK
+
+
+def _add_fly(sub) -> None:
+    from ..config.controller import ARCHITECTURES
+
+    p = sub.add_parser(
+        "fly", help="fly a scenario over MAVLink: the SITL and the companion as two processes",
+        description="Start 'pmrac-mav sitl' with the scenario (its vehicle, sensors, seed and timeline) and "
+                    "'pmrac-mav run' on one loopback UDP port, fly the scenario for its duration (lockstep "
+                    "by default), stop both and print a summary: position error from the SITL's truth, "
+                    "the adaptive estimates, real-time factor and latency.",
+        epilog="Exit status: 0 done, 1 a process failed, 2 bad input.")
+    p.add_argument("scenario", help="scenario TOML file")
+    p.add_argument("--controller", choices=ARCHITECTURES, default="hierarchical",
+                   help="controller architecture (default hierarchical)")
+    p.add_argument("--realtime", action="store_true", help="real-time SITL clock (default: lockstep, as fast "
+                   "as the two processes go)")
+    p.add_argument("--log-dir", metavar="DIR", help="keep the logs here (truth.csv, companion.csv, *.out, "
+                   "*_stats.json); default: a temporary directory, removed")
+    p.add_argument("--duration", type=float, metavar="S", help="fly only the first S s of the scenario")
+    p.add_argument("--seed", type=int, help="override the scenario's RNG seed")
+    p.add_argument("--perfect-sensors", action="store_true", help="no sensor noise or bias")
+    p.add_argument("--gcs", metavar="URL", help="also stream to a ground station, e.g. udpout:127.0.0.1:14550")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
+    p.set_defaults(func=cmd_fly)
+
+
 def add_subcommands(subparsers) -> None:
-    """Register ``sitl``, ``run``, ``inject`` and ``profile`` on the ``pmrac-mav`` parser."""
+    """Register ``sitl``, ``run``, ``inject``, ``profile`` and ``fly`` on the ``pmrac-mav`` parser."""
     _add_sitl(subparsers)
     _add_run(subparsers)
     _add_inject(subparsers)
     _add_profile(subparsers)
+    _add_fly(subparsers)

@@ -12,11 +12,14 @@ Two layers, so the MAVLink logic is testable without sockets or sleeping:
   1 Hz heartbeat task, a ticker task, signal handling, logs, clean shutdown.
 
 Loops and time. The inner loop (attitude, rates, allocation) runs on every
-``ATTITUDE_QUATERNION``, the outer (position) loop on every
-``LOCAL_POSITION_NED``; the controller's ``dt`` comes from their
-``time_boot_ms``, never from arrival times, and each motor setpoint carries
-the time of the attitude sample it answers (``time_usec``), which is what a
-lockstep simulator waits for. Everything that changes the flight (handshake
+``ATTITUDE_QUATERNION``; the outer (position) loop once per
+``LOCAL_POSITION_NED``, at the next attitude sample (the same instant: the
+SITL sends position before attitude) and with that sample's attitude, so a
+control tick is the in-process simulator's (landed flag, outer, inner). The
+controller's ``dt`` comes from the messages' ``time_boot_ms``, never from
+arrival times, and each motor setpoint carries the time of the attitude
+sample it answers (``time_usec``), which is what a lockstep simulator waits
+for. Everything that changes the flight (handshake
 steps, reference time, estimate publishing, position staleness) is decided
 on message time inside ``handle``, in message order, so a lockstep run is
 reproducible; wall time is used only for the connection timeout, command
@@ -30,7 +33,11 @@ with a typed error on refusal or timeout). Without ``--offboard``/``--arm``
 it waits for an operator to do the same from a ground station. Flying
 starts when the vehicle is armed in OFFBOARD: the reference is a
 minimum-jerk climb from where the vehicle is to the start of the reference
-trajectory (hover point), then the trajectory.
+trajectory (hover point), then the trajectory, with its time zero at the
+first position sample after that (the first instant the companion can
+answer armed; the SITL starts a scenario timeline there too, so reference,
+events and the in-process simulator share one clock). ``flight_duration_s``
+ends the run at that reference time.
 
 Safety at the edge:
 
@@ -148,6 +155,9 @@ class RuntimeConfig:
     offboard: bool = param(False, doc="switch the autopilot to OFFBOARD after streaming")
     duration_s: float = param(0.0, unit="s", lo=0.0, hi=1e6,
                               doc="stop after this much autopilot time from the first sample (0 = run until stopped)")
+    flight_duration_s: float = param(0.0, unit="s", lo=0.0, hi=1e6,
+                                     doc="stop after this much reference time from the start of the flight "
+                                         "(scenario time; 0 = no limit)")
     on_exit: str = param("land", choices=("land", "hold", "none"), doc="what to ask the autopilot on exit")
     takeoff_s: float = param(DEFAULT_TAKEOFF_S, unit="s", lo=0.5, hi=120.0,
                              doc="minimum-jerk climb from the current position to the reference start")
@@ -188,10 +198,18 @@ class RunResult:
     latency_s: list = field(default_factory=list)
     sim_span_s: float = 0.0     # autopilot time from the first to the last attitude sample
     wall_span_s: float = 0.0    # wall time over the same samples
+    flight_sim_s: float = 0.0   # autopilot time from reference time zero to the last attitude sample
+    flight_wall_s: float = 0.0  # wall time over the same samples
+    t0_s: float | None = None   # autopilot time of reference time zero (None if it never flew)
+    estimates: dict | None = None  # the controller's adaptive estimates at the end (Estimates.as_dict)
 
     @property
     def realtime_factor(self) -> float | None:
         return self.sim_span_s / self.wall_span_s if self.wall_span_s > 0 else None
+
+    @property
+    def flight_realtime_factor(self) -> float | None:
+        return self.flight_sim_s / self.flight_wall_s if self.flight_wall_s > 0 else None
 
     @property
     def exit_status(self) -> int:
@@ -233,7 +251,9 @@ class CompanionLog:
     def write(self, values: dict) -> None:
         if self._fh is None:
             return
-        self._fh.write(",".join(_fmt(values.get(c, math.nan)) for c in self.columns) + "\n")
+        get = values.get
+        nan = math.nan
+        self._fh.write(",".join(["%.7g" % get(c, nan) for c in self.columns]) + "\n")  # bools: 1 / 0
         self.rows += 1
         now = time.monotonic()
         if now - self._last_flush > 0.5:
@@ -245,12 +265,6 @@ class CompanionLog:
             self._fh.flush()
             self._fh.close()
             self._fh = None
-
-
-def _fmt(v) -> str:
-    if isinstance(v, (bool, np.bool_)):
-        return "1" if v else "0"
-    return f"{float(v):.7g}"
 
 
 def _euler(q) -> tuple[float, float, float]:
@@ -317,16 +331,21 @@ class CompanionCore:
         self.safety_hold = False
         self._paused = False
         self._outer_done = False
+        self._pos_pending = False   # a position sample waits for the next attitude sample (outer loop)
         self._t0: float | None = None
+        self._t0_pending = False    # the reference starts at the next position sample
+        self._t_fly: float | None = None
         self._traj: Trajectory | None = None
         self._ref = (np.zeros(3), np.zeros(3), np.zeros(3), 0.0)
         self._cmd = np.zeros(4)
         self._cmd_sent = np.zeros(4)
         self._next_estimates_t = 0.0
+        self._estimates_out: deque = deque()   # NAMED_VALUE_FLOATs of the latest snapshot still to send
         self._start_wall: float | None = None
         self._last_tick_wall: float | None = None
         self._wall = 0.0  # latest wall time seen by handle() / tick()
         self._wall_first: float | None = None
+        self._wall_t0: float | None = None
         self._mode_tries = 0
         self._config_queue: deque = deque()
         self.ctrl.set_armed(False)
@@ -507,14 +526,14 @@ class CompanionCore:
 
     # ------------------------------------------------------------------ telemetry
     def _valid_attitude(self, msg) -> bool:
-        q = (msg.q1, msg.q2, msg.q3, msg.q4)
-        w = (msg.rollspeed, msg.pitchspeed, msg.yawspeed)
-        if not _finite(*q, *w):
+        q1, q2, q3, q4 = msg.q1, msg.q2, msg.q3, msg.q4
+        w1, w2, w3 = msg.rollspeed, msg.pitchspeed, msg.yawspeed
+        if not math.isfinite(q1 + q2 + q3 + q4 + w1 + w2 + w3):  # NaN/inf propagate through the sum
             self.counters["rejected_nonfinite"] += 1
             return False
-        n = math.sqrt(sum(c * c for c in q))
+        n = math.sqrt(q1 * q1 + q2 * q2 + q3 * q3 + q4 * q4)
         lim = self.cfg.max_rate_rad_s
-        if abs(n - 1.0) > 0.1 or any(abs(c) > lim for c in w):
+        if abs(n - 1.0) > 0.1 or abs(w1) > lim or abs(w2) > lim or abs(w3) > lim:
             self.counters["rejected_range"] += 1
             return False
         return True
@@ -556,10 +575,18 @@ class CompanionCore:
         self._vel[:] = (msg.vx, msg.vy, msg.vz)
         if not self.flying or self.safety_hold:
             return
-        tau = t - self._t0
-        p, v, a, yaw = self._traj.at(tau) if not self._paused else self._ref
+        if self._t0_pending and not self._paused:
+            self._retarget_from_here(t)  # reference time zero = this sample (= the SITL's scenario t = 0)
+            self._t0_pending = False
+            self._wall_t0 = wall
+            p, _, _, _ = self._traj.at(self._traj.takeoff_s)
+            self.say(f"flying: climb to {np.round(p, 2).tolist()} (NED, m) in {self._traj.takeoff_s:g} s")
+        self._pos_pending = True  # the outer loop runs at the next attitude sample, with its attitude
+
+    def _outer(self, t: float) -> None:
+        """The position loop on the latest position sample (time ``t``) and the latest attitude."""
+        p, v, a, yaw = self._traj.at(t - self._t0) if not self._paused else self._ref
         self._ref = (p, v, a, yaw)
-        self.ctrl.set_landed(self.ap_landed)
         self.ctrl.set_reference(p, v, a, yaw)
         if not self.ctrl.update_outer(t, self._pos, self._vel, self._q):
             self.counters["ctrl_rejected_outer"] += 1
@@ -592,27 +619,39 @@ class CompanionCore:
         if self.safety_hold:
             return  # no more motor commands
         if self.flying:
-            t_pos = self._t_pos if self._t_pos is not None else self._t0
+            t_pos = self._t_pos if self._t_pos is not None else self._t_fly
             if t - t_pos > self.cfg.position_timeout_s:
                 self._enter_safety_hold(f"position {t - t_pos:.3f} s older than attitude", wall)
                 return
+            # one control tick in the in-process simulator's order: landed flag, outer loop on a
+            # new position sample (same instant when the streams are commensurate), inner loop
+            self.ctrl.set_landed(self.ap_landed)
+            if self._pos_pending and self._traj is not None:
+                self._pos_pending = False
+                self._outer(self._t_pos)
         if self.flying and self._outer_done:
             _, cmd = self.ctrl.update_inner(t, self._q, self._w)
             self._cmd[:] = cmd
         else:
             self._cmd[:] = 0.0  # idle: streaming before/without flight
         self._answer(t_us, self._cmd)
+        if self._estimates_out:  # one estimate per answered sample: no burst in the control path
+            self._send(self._estimates_out.popleft())
         if self.cfg.estimates_hz > 0.0 and self.flying and t >= self._next_estimates_t:
             self._next_estimates_t = t + 1.0 / self.cfg.estimates_hz
             self._publish_estimates(msg.time_boot_ms)
         if self.cfg.duration_s > 0.0 and t - self._t_first >= self.cfg.duration_s:
             self.finish("duration reached", wall)
+        elif (self.cfg.flight_duration_s > 0.0 and self.flying and not self._t0_pending
+              and t - self._t0 >= self.cfg.flight_duration_s - 1e-9):
+            self.finish("flight duration reached", wall)
 
     def _answer(self, t_us: int, cmd) -> None:
-        c = np.asarray(cmd, dtype=float)
         if self.cfg.actuator_range == "symmetric":
-            c = np.where(np.isfinite(c), 2.0 * c - 1.0, c)
-        controls = [float(x) for x in c[:4]] + [0.0] * 4
+            c = np.asarray(cmd, dtype=float)
+            controls = np.where(np.isfinite(c), 2.0 * c - 1.0, c)[:4].tolist() + [0.0] * 4
+        else:
+            controls = cmd[:4].tolist() + [0.0] * 4
         self._send(M.MAVLink_set_actuator_control_target_message(
             t_us, self.cfg.actuator_group, self.target_system, AUTOPILOT_COMPONENT_ID, controls))
         self._cmd_sent[:] = cmd
@@ -671,6 +710,7 @@ class CompanionCore:
             self._paused = False
             self.ctrl.freeze_adaptation(False)
             self._retarget_from_here()
+            self._t0_pending = False
             self.say("OFFBOARD re-engaged: resuming the reference")
         elif not engaged and self.flying and not self._paused:
             self._paused = True
@@ -687,14 +727,19 @@ class CompanionCore:
         self.ctrl.set_landed(self.ap_landed)
         self.ctrl.freeze_adaptation(False)
         self._outer_done = False
-        self._retarget_from_here()
+        self._pos_pending = False
+        self._t_fly = self._t_att
+        # reference time zero: the next position sample (the first instant answered armed, which
+        # the SITL also takes as scenario t = 0); provisionally the last attitude sample
+        self._t0 = self._t_att if self._t_att is not None else 0.0
+        self._t0_pending = True
+        self._traj = None
         if self._wall_pos is None:
             self._wall_pos = self._wall  # the wall-clock position check starts now
-        p, _, _, yaw = self._traj.at(self._traj.takeoff_s)
-        self.say(f"flying: climb to {np.round(p, 2).tolist()} (NED, m) in {self._traj.takeoff_s:g} s")
 
-    def _retarget_from_here(self) -> None:
-        """Reference: minimum-jerk climb from the current position to the reference start, then it."""
+    def _retarget_from_here(self, t0: float | None = None) -> None:
+        """Reference: minimum-jerk climb from the current position to the reference start, then it,
+        with reference time zero at ``t0`` (default: the last attitude sample)."""
         here = (float(self._pos[0]), float(self._pos[1]), float(min(self._pos[2], 0.0)))
         yaw = _euler(self._q)[2]
         ref = self.reference_cfg
@@ -703,7 +748,9 @@ class CompanionCore:
                                  yaw_deg=math.degrees(yaw), takeoff_s=self.cfg.takeoff_s)
         initial = InitialConfig(position_ned_m=here, yaw_deg=math.degrees(yaw), on_ground=True)
         self._traj = Trajectory.from_config(ref, initial)
-        self._t0 = self._t_att if self._t_att is not None else 0.0
+        if t0 is None:
+            t0 = self._t_att if self._t_att is not None else 0.0
+        self._t0 = t0
 
     def _publish_estimates(self, time_boot_ms: int) -> None:
         est = self.ctrl.estimates()
@@ -712,8 +759,9 @@ class CompanionCore:
         values += [(f"thd_att_{a}", est.theta_d_att_n_m[i]) for i, a in enumerate("xyz")]
         values += [(f"e_pos_{a}", est.e_pos_m_s[i]) for i, a in enumerate("ned")]
         values += [(f"e_att_{a}", est.e_att_rad_s[i]) for i, a in enumerate("xyz")]
-        for name, v in values:
-            self._send(M.MAVLink_named_value_float_message(time_boot_ms, name.encode("ascii"), float(v)))
+        # one snapshot (all with its time_boot_ms), sent one message per answered attitude sample
+        self._estimates_out = deque(M.MAVLink_named_value_float_message(time_boot_ms, name.encode("ascii"), float(v))
+                                    for name, v in values)
         self.counters["estimates"] += 1
 
     def _log_row(self, t: float) -> None:
@@ -802,27 +850,76 @@ class Companion:
         if self._rx_task is not None and not self._rx_task.done():
             self._rx_task.cancel()
 
-    def _flush(self) -> None:
+    def _flush(self) -> float | None:
+        """Send the outbox in order; returns the ``perf_counter`` just after the first motor
+        setpoint went out (None if there was none), the end of the latency measurement."""
         out = self.core.outbox
         if not out:
-            return
+            return None
         self.core.outbox = []
+        t_sp = None
         for msg in out:
             try:
                 self.transport.send_nowait(msg)
             except TransportClosed:
-                return
+                return t_sp
+            if t_sp is None and msg._type == "SET_ACTUATOR_CONTROL_TARGET":
+                t_sp = time.perf_counter()
+        return t_sp
 
     async def _receive(self) -> None:
         core = self.core
         tr = self.transport
+        if tr.prefers_receiver:
+            await self._receive_callbacks()
+            return
         while core.error is None and core.done_reason is None:
             msg = await tr.recv()
             core.handle(msg, time.monotonic())
             if core.outbox:
-                self._flush()
-                if msg.get_type() == "ATTITUDE_QUATERNION" and hasattr(msg, "t_rx_s"):
-                    self.latency_s.append(time.perf_counter() - msg.t_rx_s)
+                t_sp = self._flush()
+                if t_sp is not None and msg.get_type() == "ATTITUDE_QUATERNION" and hasattr(msg, "t_rx_s"):
+                    self.latency_s.append(t_sp - msg.t_rx_s)
+
+    async def _receive_callbacks(self) -> None:
+        """:meth:`_receive` with each message handled in the transport's read callback (one event-loop
+        iteration per datagram instead of a queue hand-over to this task)."""
+        core = self.core
+        tr = self.transport
+        done = asyncio.get_running_loop().create_future()
+        latency = self.latency_s
+        flush = self._flush
+        mono = time.monotonic
+
+        def on_message(msg) -> None:
+            if done.done():
+                return
+            if msg is None:
+                done.set_exception(TransportClosed("transport closed"))
+                return
+            try:
+                core.handle(msg, mono())
+                if core.outbox:
+                    t_sp = flush()
+                    if t_sp is not None and msg._type == "ATTITUDE_QUATERNION":
+                        latency.append(t_sp - msg.t_rx_s)
+            except BaseException as exc:  # noqa: BLE001 - surfaces in run(), not in the event loop's log
+                done.set_exception(exc)
+                return
+            if core.error is not None or core.done_reason is not None:
+                done.set_result(None)
+
+        try:
+            while not done.done() and (queued := tr.recv_nowait()) is not None:
+                on_message(queued)
+        except TransportClosed as exc:
+            if not done.done():
+                done.set_exception(exc)
+        tr.set_receiver(on_message)
+        try:
+            await done
+        finally:
+            tr.set_receiver(None)
 
     async def _heartbeats(self) -> None:
         while True:
@@ -885,6 +982,14 @@ class Companion:
         spans = {}
         if core._t_first is not None:
             spans = {"sim_span_s": core._t_att - core._t_first, "wall_span_s": core._wall_att - core._wall_first}
+        if core.flew and core._wall_t0 is not None:
+            spans.update(flight_sim_s=core._t_att - core._t0, flight_wall_s=core._wall_att - core._wall_t0,
+                         t0_s=core._t0)
+        if core.flew:
+            try:
+                spans["estimates"] = core.ctrl.estimates().as_dict()
+            except AttributeError:
+                pass
         return RunResult(reason=core.done_reason or "stopped", flew=core.flew, safety_hold=core.safety_hold,
                          counters=Counter(core.counters), latency_s=list(self.latency_s), **spans)
 

@@ -47,6 +47,13 @@ mavutil.set_dialect("common")
 
 MAVLink_message = mavlink.MAVLink_message
 
+try:  # the CRC pymavlink itself uses when fastcrc is installed (a pymavlink dependency)
+    from fastcrc.crc16 import mcrf4xx as _mcrf4xx
+except ImportError:  # pragma: no cover - pure-Python fallback
+    def _mcrf4xx(data: bytes, crc: int = 0xFFFF) -> int:
+        c = mavlink.x25crc(data)
+        return c.crc
+
 # --------------------------------------------------------------------------- ids
 AUTOPILOT_COMPONENT_ID = mavlink.MAV_COMP_ID_AUTOPILOT1          # 1
 ONBOARD_COMPONENT_ID = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER      # 191
@@ -213,6 +220,154 @@ def bound_port(conn) -> int:
     return int(sock.getsockname()[1]) if hasattr(sock, "getsockname") else 0
 
 
+# --------------------------------------------------------------------------- fast codec
+_HDR2 = struct.Struct("<BBBBBBBHB")
+_CRC = struct.Struct("<H")
+_MAGIC2 = 0xFD
+
+
+class _MsgInfo:
+    """Wire layout of one message type (from pymavlink's generated class)."""
+
+    __slots__ = ("cls", "msgid", "extra", "unpacker", "size", "wire", "fields", "simple", "packable")
+
+    def __init__(self, cls):
+        self.cls = cls
+        self.msgid = cls.id
+        self.extra = bytes([cls.crc_extra])
+        self.unpacker = cls.unpacker
+        self.size = cls.unpacker.size
+        lengths = list(cls.lengths)            # wire order
+        starts = [sum(lengths[:k]) for k in range(len(lengths))]
+        arrays = list(cls.array_lengths)
+        chars = [t.startswith("char") for t in cls.fieldtypes]
+        self.packable = not any(chars)         # char arrays: left to pymavlink
+        # fieldnames order: (name, start in the unpacked tuple, array length or 0)
+        # (lengths, array_lengths are in wire order; orders[i] is the wire index of fieldnames[i])
+        self.fields = tuple((name, starts[cls.orders[i]], arrays[cls.orders[i]])
+                            for i, name in enumerate(cls.fieldnames))
+        self.simple = all(n == 0 for _, _, n in self.fields)
+        self.wire = tuple(zip(cls.ordered_fieldnames, arrays))
+
+
+_INFO: dict = {}
+
+
+def _info(cls) -> _MsgInfo:
+    info = _INFO.get(cls)
+    if info is None:
+        info = _INFO[cls] = _MsgInfo(cls)
+    return info
+
+
+class FastCodec:
+    """MAVLink 2 framing with ``struct`` and the C CRC, for the per-sample messages.
+
+    pymavlink builds a header object, a CRC object and byte arrays for every
+    message it packs, and parses byte by byte; at 500 Hz that is most of a
+    MAVLink endpoint's time. This codec produces the same bytes
+    (:meth:`pack`: payload truncated as MAVLink 2 requires, the connection's
+    sequence number, system and component ids) and decodes a datagram that
+    holds exactly one unsigned MAVLink 2 frame of a known type into the same
+    pymavlink message object (:meth:`decode`; ``None`` for anything else, which
+    the caller hands to pymavlink). Types with ``char`` fields are left to
+    pymavlink; signing is not supported here (pymavlink handles signed links).
+    """
+
+    def __init__(self, mav, decode_ids=None):
+        self.mav = mav
+        ids = decode_ids if decode_ids is not None else ()
+        self._decode = {i: _info(mavlink.mavlink_map[i]) for i in ids if i in mavlink.mavlink_map}
+        self._header = mavlink.MAVLink_header
+
+    def pack_values(self, info: _MsgInfo, values) -> bytes:
+        """Frame a payload given as the wire-order values (arrays flattened)."""
+        mav = self.mav
+        payload = info.unpacker.pack(*values)
+        body = payload.rstrip(b"\x00") or payload[:1]
+        msgid = info.msgid
+        hdr = _HDR2.pack(_MAGIC2, len(body), 0, 0, mav.seq, mav.srcSystem, mav.srcComponent,
+                         msgid & 0xFFFF, msgid >> 16)
+        mav.seq = (mav.seq + 1) & 0xFF
+        frame = hdr + body
+        return frame + _CRC.pack(_mcrf4xx(frame[1:] + info.extra, 0xFFFF))
+
+    def pack(self, msg) -> bytes:
+        """The wire bytes of a pymavlink message (and the sequence number advanced)."""
+        mav = self.mav
+        info = _INFO.get(type(msg)) or _info(type(msg))
+        if not info.packable or mav.signing.sign_outgoing:
+            raw = msg.pack(mav)
+            mav.seq = (mav.seq + 1) & 0xFF
+            return raw
+        vals = []
+        for name, n in info.wire:
+            v = getattr(msg, name)
+            if n:
+                vals.extend(v[:n])
+            else:
+                vals.append(v)
+        return self.pack_values(info, vals)
+
+    def decode(self, data):
+        """The message in ``data`` (one whole datagram), or None if it is not a single valid
+        unsigned MAVLink 2 frame of a type this codec decodes."""
+        n = len(data)
+        if n < 12 or data[0] != _MAGIC2 or data[2] != 0:
+            return None
+        plen = data[1]
+        if n != plen + 12:
+            return None
+        info = self._decode.get(data[7] | data[8] << 8 | data[9] << 16)
+        if info is None:
+            return None
+        crc = data[n - 2] | data[n - 1] << 8
+        if _mcrf4xx(bytes(data[1:n - 2]) + info.extra, 0xFFFF) != crc:
+            return None
+        payload = data[10:n - 2]
+        if plen < info.size:
+            payload = bytes(payload) + bytes(info.size - plen)
+        t = info.unpacker.unpack(payload[:info.size])
+        cls = info.cls
+        m = cls.__new__(cls)
+        d = m.__dict__
+        if info.simple:
+            for name, i, _ in info.fields:
+                d[name] = t[i]
+        else:
+            for name, i, k in info.fields:
+                d[name] = list(t[i:i + k]) if k else t[i]
+        d["_fieldnames"] = cls.fieldnames
+        d["_type"] = cls.msgname
+        d["_signed"] = False
+        d["_link_id"] = None
+        d["_instances"] = None
+        d["_instance_field"] = cls.instance_field
+        d["_instance_offset"] = cls.instance_offset
+        d["_msgbuf"] = bytearray(data)
+        d["_payload"] = data[10:n - 2]
+        d["_crc"] = crc
+        d["_header"] = self._header(info.msgid, 0, 0, plen, data[4], data[5], data[6])
+        return m
+
+
+FAST_TELEMETRY_IDS = (mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
+                      mavlink.MAVLINK_MSG_ID_ATTITUDE, mavlink.MAVLINK_MSG_ID_HIGHRES_IMU,
+                      mavlink.MAVLINK_MSG_ID_ACTUATOR_OUTPUT_STATUS, mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE,
+                      mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, mavlink.MAVLINK_MSG_ID_SYSTEM_TIME,
+                      mavlink.MAVLINK_MSG_ID_SYS_STATUS, mavlink.MAVLINK_MSG_ID_HEARTBEAT)
+"""What an autopilot streams: decoded by :class:`FastCodec` on the companion side."""
+FAST_SETPOINT_IDS = (mavlink.MAVLINK_MSG_ID_SET_ACTUATOR_CONTROL_TARGET, mavlink.MAVLINK_MSG_ID_HEARTBEAT)
+"""What a companion streams: decoded by :class:`FastCodec` on the SITL side."""
+
+
+def attach_codec(conn, decode_ids=()) -> FastCodec:
+    """A :class:`FastCodec` on a pymavlink connection (kept as ``conn.fast_codec``)."""
+    codec = FastCodec(conn.mav, decode_ids)
+    conn.fast_codec = codec
+    return codec
+
+
 def read_messages(conn) -> list | None:
     """All messages that can be read from ``conn`` now without blocking (robust parsing).
 
@@ -221,11 +376,16 @@ def read_messages(conn) -> list | None:
     """
     out = []
     if isinstance(conn, mavutil.mavudp):
+        codec = getattr(conn, "fast_codec", None)
         for _ in range(256):  # one datagram per read; bounded so a flood cannot starve the loop
             data = conn.recv()
             if not data:
                 break
-            out.extend(_parse(conn, data))
+            m = codec.decode(data) if codec is not None else None
+            if m is not None:
+                out.append(m)
+            else:
+                out.extend(_parse(conn, data))
         return out
     if isinstance(conn, (mavutil.mavtcp, mavutil.mavtcpin)):
         return _read_tcp(conn)
@@ -320,6 +480,9 @@ class Transport:
     number. ``close()`` is idempotent; ``recv`` then raises :class:`TransportClosed`.
     """
 
+    prefers_receiver = False
+    """True if handing messages to a callback (:meth:`set_receiver`) saves work over ``recv``."""
+
     def __init__(self, *, source_system: int, source_component: int, tlog: str | Path | None = None):
         self.source_system = int(source_system)
         self.source_component = int(source_component)
@@ -328,6 +491,13 @@ class Transport:
         self.received = 0
         self._queue: asyncio.Queue | None = None
         self._closed = False
+        self._receiver: Callable | None = None
+
+    def set_receiver(self, callback: Callable | None) -> None:
+        """Hand each received message to ``callback(msg)`` as it arrives, instead of queueing it for
+        :meth:`recv` (``callback(None)``: the link closed); ``None`` goes back to queueing. Messages
+        queued before are not replayed: drain them with :meth:`recv_nowait` first."""
+        self._receiver = callback
 
     # -- to implement --------------------------------------------------------
     async def open(self) -> None:
@@ -353,7 +523,11 @@ class Transport:
             self.received += 1
             if self.tlog is not None:
                 self.tlog.write(m.get_msgbuf())
-            q.put_nowait(m)
+            receiver = self._receiver
+            if receiver is not None:
+                receiver(m)
+            else:
+                q.put_nowait(m)
 
     async def recv(self):
         q = self._ensure_queue()
@@ -393,6 +567,8 @@ class Transport:
             return
         self._closed = True
         self._ensure_queue().put_nowait(None)
+        if self._receiver is not None:
+            self._receiver(None)
         if self.tlog is not None:
             self.tlog.close()
 
@@ -409,7 +585,15 @@ class Transport:
 
 
 class PymavlinkTransport(Transport):
-    """A pymavlink connection on the asyncio loop (udpin/udpout/tcp/tcpin/serial)."""
+    """A pymavlink connection on the asyncio loop (udpin/udpout/tcp/tcpin/serial).
+
+    Frames are packed, and single-frame UDP datagrams of the telemetry streams
+    decoded, by :class:`FastCodec` (the same bytes and message objects as
+    pymavlink, a fraction of the time); ``t_rx_s`` is taken before the datagram
+    is read, so latencies measured from it include reading and decoding.
+    """
+
+    prefers_receiver = True
 
     def __init__(self, url: str | LinkUrl, *, source_system: int = DEFAULT_VEHICLE_SYSTEM_ID,
                  source_component: int = ONBOARD_COMPONENT_ID, tlog: str | Path | None = None,
@@ -418,6 +602,7 @@ class PymavlinkTransport(Transport):
         self.url = url if isinstance(url, LinkUrl) else parse_url(url)
         self.connect_timeout_s = float(connect_timeout_s)
         self.conn = None
+        self._codec: FastCodec | None = None
         self._fd: int | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
 
@@ -436,6 +621,7 @@ class PymavlinkTransport(Transport):
                                          source_component=self.source_component)
         except OSError as exc:
             raise TransportClosed(f"cannot open {self.url}: {exc.strerror or exc}") from None
+        self._codec = attach_codec(self.conn, FAST_TELEMETRY_IDS)
         self._attach()
 
     @property
@@ -447,20 +633,23 @@ class PymavlinkTransport(Transport):
         self._loop.add_reader(self._fd, self._on_readable)
 
     def _on_readable(self) -> None:
+        t_rx = time.perf_counter()
         msgs = read_messages(self.conn)
         if msgs is None:  # stream peer went away
             self._detach()
             self._closed = True
             self._ensure_queue().put_nowait(None)
+            if self._receiver is not None:
+                self._receiver(None)
             return
         if connection_fd(self.conn) != self._fd:  # TCP server: accepted / lost a client
             self._detach()
             self._attach()
         if msgs:
-            self._deliver(msgs, time.perf_counter())
+            self._deliver(msgs, t_rx)
 
     def _pack(self, msg) -> bytes:
-        return msg.pack(self.conn.mav)
+        return self._codec.pack(msg)
 
     def _write(self, packet: bytes) -> None:
         if self.conn is None:
