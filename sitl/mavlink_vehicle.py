@@ -75,6 +75,7 @@ from pathlib import Path
 
 import numpy as np
 
+from pmrac_mav.core.mathk import quat_to_euler
 from pmrac_mav.model.effectiveness import command_to_thrust, thrust_to_command
 from pmrac_mav.runtime.inject import horizontal_wind
 from pmrac_mav.runtime.transport import (
@@ -386,11 +387,8 @@ class MemoryLink:
 
 # --------------------------------------------------------------------------- helpers
 def _euler(q) -> tuple[float, float, float]:
-    w, x, y, z = (float(c) for c in q)
-    roll = math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
-    pitch = math.asin(max(-1.0, min(1.0, 2.0 * (w * y - z * x))))
-    yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
-    return roll, pitch, yaw
+    """(roll, pitch, yaw) in rad of q = [w, x, y, z] (the project's one conversion)."""
+    return quat_to_euler(float(q[0]), float(q[1]), float(q[2]), float(q[3]))
 
 
 def _mode_allowed(main: int, sub: int) -> bool:

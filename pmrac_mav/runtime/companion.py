@@ -68,6 +68,7 @@ import numpy as np
 from ..config.schema import build, load_toml, param
 from ..config.scenario import HoverReference, InitialConfig
 from ..model.trajectory import Trajectory
+from ..core.mathk import quat_to_euler
 from .transport import (
     AUTOPILOT_COMPONENT_ID, DO_SET_MODE_BASE, PX4_AUTO_LAND, PX4_AUTO_LOITER, PX4_MAIN_AUTO,
     PX4_MAIN_OFFBOARD, PX4_MODE_OFFBOARD, Transport, TransportClosed, is_armed, mavlink as M,
@@ -268,10 +269,8 @@ class CompanionLog:
 
 
 def _euler(q) -> tuple[float, float, float]:
-    w, x, y, z = q
-    return (math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y)),
-            math.asin(max(-1.0, min(1.0, 2.0 * (w * y - z * x)))),
-            math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z)))
+    """(roll, pitch, yaw) in rad of q = [w, x, y, z] (the project's one conversion)."""
+    return quat_to_euler(float(q[0]), float(q[1]), float(q[2]), float(q[3]))
 
 
 def _finite(*vals) -> bool:
