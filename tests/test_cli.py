@@ -127,3 +127,10 @@ def test_bad_arguments_are_one_line_errors_before_flying(capsys, extra, needle):
     assert main(["sim", "configs/scenarios/hover.toml", *extra]) == 2
     err = capsys.readouterr().err
     assert needle in err and err.count("\n") == 1 and "Traceback" not in err
+
+
+def test_step_scenario_reports_its_step_response(capsys):
+    assert main(["sim", "configs/scenarios/step_north.toml", "--controller", "baseline", "--json"]) == 0
+    sr = json.loads(capsys.readouterr().out)["step_response"]
+    assert sr["axis"] == "N"
+    assert 0.0 <= sr["overshoot_frac"] <= 0.10 and 0.0 < sr["settle_2pct_s"] <= 3.0

@@ -231,6 +231,16 @@ def result_json(res: SimResult) -> dict:
     }
     out.update(res.metrics)
     out["realtime_factor"] = out["duration_s"] / res.wall_s if res.wall_s > 0 else None
+    ref = res.scenario.reference
+    if getattr(ref, "kind", None) == "step" and len(res.log):
+        # figures of merit of a step reference, on the axis with the largest step
+        from .metrics import step_response
+
+        axis = int(np.argmax(np.abs(ref.step_ned_m)))
+        y0 = ref.position_ned_m[axis]
+        t_step = res.scenario.reference_start_s + ref.step_t_s
+        sr = step_response(res.log.t, res.log.col("pos_" + "ned"[axis]), t_step, y0, y0 + ref.step_ned_m[axis])
+        out["step_response"] = {"axis": "NED"[axis], **sr}
     return out
 
 
