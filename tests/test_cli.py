@@ -134,3 +134,15 @@ def test_step_scenario_reports_its_step_response(capsys):
     sr = json.loads(capsys.readouterr().out)["step_response"]
     assert sr["axis"] == "N"
     assert 0.0 <= sr["overshoot_frac"] <= 0.10 and 0.0 < sr["settle_2pct_s"] <= 3.0
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["inject", "motor", "5", "--efficiency", "0.5"], "motor must be 1..4"),
+    (["inject", "motor", "1", "--efficiency", "2"], "--efficiency must be in [0, 1]"),
+    (["inject", "wind", "--speed", "-3", "--from", "270"], "--speed must be in"),
+    (["inject", "wind", "--speed", "3", "--from", "nan"], "--from must be in"),
+])
+def test_inject_refuses_bad_values_before_connecting(capsys, args, needle):
+    assert main(args) == 2  # no vehicle is listening: the value check must come first
+    err = capsys.readouterr().err
+    assert needle in err and err.count("\n") == 1

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import math
 import json
 import signal
 import sys
@@ -324,6 +325,23 @@ def _add_run(sub) -> None:
 
 
 # --------------------------------------------------------------------------- inject / profile
+def _check_inject_args(args) -> None:
+    """Refuse out-of-range values before touching the link (one-line error, exit 2)."""
+    def finite_in(name, v, lo, hi, unit=""):
+        if v is not None and not (math.isfinite(v) and lo <= v <= hi):
+            raise ValueError(f"{name} must be in [{lo:g}, {hi:g}]{unit}, got {v!r}")
+
+    if args.what == "motor":
+        if not 1 <= args.motor <= 4:
+            raise ValueError(f"motor must be 1..4 (PX4 quad-X numbering), got {args.motor}")
+        finite_in("--efficiency", args.efficiency, 0.0, 1.0)
+    else:
+        finite_in("--speed", args.speed, 0.0, 100.0, " m/s")
+        finite_in("--from", args.from_deg, -360.0, 360.0, " deg")
+        finite_in("--turb", args.turb, 0.0, 50.0, " m/s")
+        finite_in("--tc", args.tc, 0.0, 3600.0, " s")
+
+
 def cmd_inject(args) -> int:
     from .inject import InjectError, make_injector
 
@@ -344,8 +362,7 @@ def cmd_inject(args) -> int:
             return (f"wind {args.speed:g} m/s from {args.from_deg:g} deg"
                     + (f", turbulence {args.turb:g} m/s" if args.turb is not None else ""))
 
-    if args.what == "motor" and not 1 <= args.motor <= 4:
-        raise ValueError(f"motor must be 1..4 (PX4 quad-X numbering), got {args.motor}")
+    _check_inject_args(args)
     try:
         done = asyncio.run(go())
     except (InjectError, OSError) as exc:

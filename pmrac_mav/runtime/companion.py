@@ -354,9 +354,9 @@ class CompanionCore:
         self.outbox.append(msg)
 
     def _fail(self, err: CompanionError) -> None:
+        """Record the first error; the caller (the CLI) reports it once, on one line."""
         if self.error is None:
             self.error = err
-            self.say(f"error: {err}")
 
     def _wall_limit(self, seconds: float) -> float:
         return seconds * 30.0 if self.cfg.lockstep else seconds
