@@ -223,9 +223,10 @@ class Params:
         for s in specs:
             self.values[s.name] = int(s.default) if s.type == "INT32" else float(s.default)
         for k, v in (overrides or {}).items():
+            if k not in self.specs:
+                raise ValueError(f"unknown parameter {k} (known: {', '.join(self.names)})")
             if not self.set(k, v):
-                raise ValueError(f"parameter {k}: value {v!r} not accepted "
-                                 f"(known: {k in self.specs}, range {self.range_text(k)})")
+                raise ValueError(f"parameter {k}: value {v!r} out of range {self.range_text(k)}")
 
     def range_text(self, name: str) -> str:
         s = self.specs.get(name)
