@@ -166,8 +166,7 @@ def test_predictor_error_decays_like_minus_k_e(vehicle, k_dt):
     S[L.S_W_HAT:L.S_W_HAT + 3] = [0.3, -0.2, 0.1]
     S[L.S_V_PREV:L.S_V_PREV + 3] = 0.0
     S[L.S_V_HAT:L.S_V_HAT + 3] = [0.5, 0.4, -0.3]
-    N = np.zeros((3, 4))
-    N[2, :] = -hover * 0 - 1.0  # (-R e3) sᵀ / s  at level attitude: -e3 per rotor
+    # N = avg((-R e3) sᵀ) at level attitude
     S[L.S_N_PREV:L.S_N_PREV + 12] = (np.outer([0.0, 0.0, -1.0], s)).ravel()
     e_att0 = -S[L.S_W_HAT:L.S_W_HAT + 3].copy()
     e_pos0 = -S[L.S_V_HAT:L.S_V_HAT + 3].copy()
@@ -177,12 +176,6 @@ def test_predictor_error_decays_like_minus_k_e(vehicle, k_dt):
         np.testing.assert_allclose(S[L.S_E_ATT:L.S_E_ATT + 3], e_att0 * math.exp(-k * n * dt), atol=1e-12)
         np.testing.assert_allclose(S[L.S_E_POS:L.S_E_POS + 3], e_pos0 * math.exp(-k * n * dt), atol=1e-12)
 
-
-def test_forward_euler_would_diverge_where_ours_is_stable():
-    # the reason for the exact discretisation: |1 - K dt| > 1 for K dt > 2
-    k_dt = 3.0
-    assert abs(1.0 - k_dt) > 1.0
-    assert 0.0 < math.exp(-k_dt) < 1.0
 
 
 # -------------------------------------------------- compiled vs interpreted
