@@ -77,8 +77,8 @@ import numpy as np
 
 from pmrac_mav.core.mathk import quat_to_euler
 from pmrac_mav.model.effectiveness import command_to_thrust, thrust_to_command
-from pmrac_mav.runtime.inject import horizontal_wind
-from pmrac_mav.runtime.transport import (
+from pmrac_mav.model.wind import horizontal_wind
+from pmrac_mav.link.transport import (
     FAST_SETPOINT_IDS, FastCodec, _info as _msg_info, attach_codec, AUTOPILOT_COMPONENT_ID, PX4_AUTO_LAND, PX4_AUTO_LOITER, PX4_AUTO_READY, PX4_AUTO_RTL,
     PX4_AUTO_TAKEOFF, PX4_MAIN_ALTCTL, PX4_MAIN_AUTO, PX4_MAIN_MANUAL, PX4_MAIN_OFFBOARD,
     PX4_MAIN_POSCTL, PX4_MAIN_STABILIZED, PX4_MODE_HOLD, PX4_MODE_LAND, PX4_MODE_OFFBOARD,

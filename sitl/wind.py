@@ -30,6 +30,7 @@ import math
 import numpy as np
 
 from pmrac_mav.jit import kernel
+from pmrac_mav.model.wind import wind_from_speed_dir  # noqa: F401  (re-exported: the plant's users)
 
 GUST_CAPACITY = 8
 WP_MEAN = 0
@@ -44,22 +45,6 @@ G_DURATION = 4
 WIND_PRM_SIZE = WP_GUSTS + GUST_STRIDE * GUST_CAPACITY
 
 DEFAULT_NOISE_BLOCK = 4096
-
-
-def wind_from_speed_dir(speed_m_s: float, from_deg: float, down_m_s: float = 0.0) -> np.ndarray:
-    """Mean NED wind from a speed and the direction it blows FROM (meteorological).
-
-    From 0° (north) it blows south, ``(-speed, 0, 0)``; from 270° (west) it
-    blows east, ``(0, +speed, 0)`` (ArduPilot's ``SIM_WIND_DIR``).
-    """
-    if not (math.isfinite(speed_m_s) and math.isfinite(from_deg) and math.isfinite(down_m_s)):
-        raise ValueError(f"wind speed/direction must be finite, got {speed_m_s!r}, {from_deg!r}")
-    if speed_m_s < 0.0:
-        raise ValueError(f"wind speed must be >= 0 m/s, got {speed_m_s!r}")
-    a = math.radians(from_deg)
-    v = np.array([-speed_m_s * math.cos(a), -speed_m_s * math.sin(a), down_m_s])
-    v[np.abs(v) < 1e-12 * max(speed_m_s, 1.0)] = 0.0  # exact zeros at the cardinal directions
-    return v + 0.0  # no negative zeros
 
 
 @kernel

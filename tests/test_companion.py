@@ -23,7 +23,7 @@ from pmrac_mav.runtime.companion import (
     CommandFailed, CommandTimeout, Companion, CompanionCore, CompanionLog, ConnectionTimeout, RuntimeConfig,
     warm_up,
 )
-from pmrac_mav.runtime.transport import (
+from pmrac_mav.link.transport import (
     PX4_AUTO_LAND, PX4_AUTO_LOITER, PX4_MAIN_AUTO, PX4_MODE_HOLD, PX4_MODE_OFFBOARD, MemoryTransport, mavlink as M,
     memory_pair, packer,
 )

@@ -23,7 +23,7 @@ import pytest
 
 from pmrac_mav.config.vehicle import load_vehicle
 from pmrac_mav.runtime.cli import cmd_inject, cmd_profile_play
-from pmrac_mav.runtime.transport import free_udp_port
+from pmrac_mav.link.transport import free_udp_port
 from sitl.mavlink_vehicle import SitlThread, build_sitl
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -271,7 +271,7 @@ ramp_s = 0.5
 
 # --------------------------------------------------------------------------- offboard loss, process level
 def _drain_heartbeats(conn, out: list) -> None:
-    from pmrac_mav.runtime.transport import read_messages
+    from pmrac_mav.link.transport import read_messages
 
     for m in read_messages(conn) or []:
         if m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1:
@@ -294,7 +294,7 @@ def test_sigkilled_companion_the_sitl_holds_then_lands(tmp_path):
     (they are not left at the last command), the mode switches to HOLD after COM_OF_LOSS_T (reported in
     its heartbeats), then LAND after SIM_OBL_HOLD_T: touchdown, motors stopped, disarmed. All on
     simulated time."""
-    from pmrac_mav.runtime.transport import PX4_MODE_HOLD, PX4_MODE_LAND, PX4_MODE_OFFBOARD, open_mavlink
+    from pmrac_mav.link.transport import PX4_MODE_HOLD, PX4_MODE_LAND, PX4_MODE_OFFBOARD, open_mavlink
 
     loss_t, hold_t = 1.0, 3.0
     p_api, p_gcs = free_udp_port(), free_udp_port()
@@ -501,7 +501,7 @@ def test_fast_codec_frames_and_decodes_like_pymavlink():
     a bad CRC, two frames in one datagram) is left to pymavlink."""
     import math
 
-    from pmrac_mav.runtime.transport import FAST_SETPOINT_IDS, FAST_TELEMETRY_IDS, FastCodec, mavlink as M
+    from pmrac_mav.link.transport import FAST_SETPOINT_IDS, FAST_TELEMETRY_IDS, FastCodec, mavlink as M
 
     ref_mav, fast_mav = M.MAVLink(None, srcSystem=1, srcComponent=191), M.MAVLink(None, srcSystem=1, srcComponent=191)
     codec = FastCodec(fast_mav, FAST_TELEMETRY_IDS + FAST_SETPOINT_IDS)

@@ -18,7 +18,7 @@ from pathlib import Path
 import pytest
 
 from pmrac_mav.config.vehicle import load_vehicle
-from pmrac_mav.runtime.transport import free_udp_port
+from pmrac_mav.link.transport import free_udp_port
 from sitl.mavlink_vehicle import SitlThread, build_sitl
 
 ROOT = Path(__file__).resolve().parents[1]

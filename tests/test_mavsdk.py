@@ -13,7 +13,7 @@ import math
 import pytest
 
 from pmrac_mav.config.vehicle import load_vehicle
-from pmrac_mav.runtime.transport import free_udp_port
+from pmrac_mav.link.transport import free_udp_port
 from sitl.mavlink_vehicle import SitlThread, build_sitl
 
 mavsdk = pytest.importorskip("mavsdk")

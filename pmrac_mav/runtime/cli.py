@@ -81,7 +81,7 @@ def cmd_sitl(args) -> int:
     from ..config.scenario import load_scenario
     from ..config.sensors import SensorsConfig
     from ..config.vehicle import load_vehicle
-    from ..runtime.transport import parse_url
+    from ..link.transport import parse_url
     from sitl.mavlink_vehicle import DEFAULT_RATES_HZ, DEFAULT_URLS, SitlOptions, build_sitl
 
     from dataclasses import replace
@@ -191,7 +191,7 @@ def build_companion(args):
     from ..config.vehicle import load_vehicle
     from ..controller import Controller
     from .companion import CompanionCore, CompanionLog, runtime_config_from_toml, warm_up
-    from .transport import PymavlinkTransport
+    from ..link.transport import PymavlinkTransport
 
     scenario = load_scenario(args.scenario) if args.scenario else None
     if args.vehicle:

@@ -69,7 +69,7 @@ from ..config.schema import build, load_toml, param
 from ..config.scenario import HoverReference, InitialConfig
 from ..model.trajectory import Trajectory
 from ..core.mathk import quat_to_euler
-from .transport import (
+from ..link.transport import (
     AUTOPILOT_COMPONENT_ID, DO_SET_MODE_BASE, PX4_AUTO_LAND, PX4_AUTO_LOITER, PX4_MAIN_AUTO,
     PX4_MAIN_OFFBOARD, PX4_MODE_OFFBOARD, Transport, TransportClosed, is_armed, mavlink as M,
     px4_mode_name,
@@ -824,7 +824,7 @@ class CompanionCore:
 
 # --------------------------------------------------------------------------- the asyncio shell
 class Companion:
-    """Run a :class:`CompanionCore` over a :class:`~pmrac_mav.runtime.transport.Transport`.
+    """Run a :class:`CompanionCore` over a :class:`~pmrac_mav.link.transport.Transport`.
 
     ``await Companion(...).run()`` returns a :class:`RunResult` or raises a
     :class:`CompanionError`; :meth:`stop` (also wired to SIGINT/SIGTERM with

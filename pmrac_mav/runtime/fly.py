@@ -129,7 +129,7 @@ def fly(scenario_path: str | Path, *, controller: str = DEFAULT_CONTROLLER, lock
     duration). Both processes are always ended before it returns.
     """
     from ..config.scenario import load_scenario
-    from .transport import free_udp_port, parse_url
+    from ..link.transport import free_udp_port, parse_url
 
     say = say or (lambda text: None)
     path = Path(scenario_path).resolve()

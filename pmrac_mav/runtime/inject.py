@@ -36,7 +36,8 @@ import time
 import numpy as np
 
 from ..config.scenario import efficiencies_at, wind_at
-from .transport import (
+from ..model.wind import horizontal_wind
+from ..link.transport import (
     AUTOPILOT_COMPONENT_ID, PymavlinkTransport, TransportClosed, decode_param_int, encode_param_int, is_armed,
     mavlink as M, param_id_str, parse_url,
 )
@@ -63,13 +64,6 @@ def wind_params(speed_m_s: float, from_deg: float) -> tuple[float, float]:
     if not math.isfinite(from_deg):
         raise InjectError(f"wind direction must be finite, got {from_deg}")
     return float(speed_m_s), float(from_deg) % 360.0
-
-
-def horizontal_wind(mean_ned) -> tuple[float, float]:
-    """Speed and from-direction (deg) of the horizontal part of a NED wind vector."""
-    n, e = float(mean_ned[0]), float(mean_ned[1])
-    speed = math.hypot(n, e)
-    return speed, (math.degrees(math.atan2(-e, -n)) % 360.0) if speed > 1e-9 else 0.0
 
 
 class Injector:
