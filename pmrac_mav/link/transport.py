@@ -43,6 +43,8 @@ os.environ["MAVLINK20"] = "1"  # before pymavlink.mavutil: MAVLink 2 framing and
 from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
+from .signing import sign_frame as _sign_frame, verify as _verify  # noqa: E402
+
 mavutil.set_dialect("common")
 
 MAVLink_message = mavlink.MAVLink_message
@@ -252,6 +254,9 @@ class _MsgInfo:
 
 _INFO: dict = {}
 
+DROPPED = object()
+"""What :meth:`FastCodec.decode` returns for a frame that signing rejects (already counted)."""
+
 
 def _info(cls) -> _MsgInfo:
     info = _INFO.get(cls)
@@ -271,7 +276,13 @@ class FastCodec:
     holds exactly one unsigned MAVLink 2 frame of a known type into the same
     pymavlink message object (:meth:`decode`; ``None`` for anything else, which
     the caller hands to pymavlink). Types with ``char`` fields are left to
-    pymavlink; signing is not supported here (pymavlink handles signed links).
+    pymavlink.
+
+    Signing (:mod:`pmrac_mav.link.signing`, state in ``mav.signing``, shared
+    with pymavlink's own packing and parsing): with a key, :meth:`pack` signs
+    every frame and :meth:`decode` verifies signed frames (signature, then
+    timestamp per stream) and returns :data:`DROPPED` for an unsigned, badly
+    signed or replayed frame (counted in ``mav.signing_stats``).
     """
 
     def __init__(self, mav, decode_ids=None):
@@ -286,18 +297,23 @@ class FastCodec:
         payload = info.unpacker.pack(*values)
         body = payload.rstrip(b"\x00") or payload[:1]
         msgid = info.msgid
-        hdr = _HDR2.pack(_MAGIC2, len(body), 0, 0, mav.seq, mav.srcSystem, mav.srcComponent,
+        signing = mav.signing
+        signed = signing.sign_outgoing
+        hdr = _HDR2.pack(_MAGIC2, len(body), 1 if signed else 0, 0, mav.seq, mav.srcSystem, mav.srcComponent,
                          msgid & 0xFFFF, msgid >> 16)
         mav.seq = (mav.seq + 1) & 0xFF
         frame = hdr + body
-        return frame + _CRC.pack(_mcrf4xx(frame[1:] + info.extra, 0xFFFF))
+        frame += _CRC.pack(_mcrf4xx(frame[1:] + info.extra, 0xFFFF))
+        if signed:
+            return _sign_frame(mav, frame)
+        return frame
 
     def pack(self, msg) -> bytes:
         """The wire bytes of a pymavlink message (and the sequence number advanced)."""
         mav = self.mav
         info = _INFO.get(type(msg)) or _info(type(msg))
-        if not info.packable or mav.signing.sign_outgoing:
-            raw = msg.pack(mav)
+        if not info.packable:
+            raw = msg.pack(mav)  # pymavlink signs too when signing is on
             mav.seq = (mav.seq + 1) & 0xFF
             return raw
         vals = []
@@ -310,20 +326,42 @@ class FastCodec:
         return self.pack_values(info, vals)
 
     def decode(self, data):
-        """The message in ``data`` (one whole datagram), or None if it is not a single valid
-        unsigned MAVLink 2 frame of a type this codec decodes."""
+        """The message in ``data`` (one whole datagram); None if it is not a single valid MAVLink 2
+        frame of a type this codec decodes (the caller hands it to pymavlink); :data:`DROPPED` if
+        signing is on and the frame is unsigned, badly signed or replayed (counted)."""
         n = len(data)
-        if n < 12 or data[0] != _MAGIC2 or data[2] != 0:
+        if n < 12 or data[0] != _MAGIC2:
             return None
+        flags = data[2]
         plen = data[1]
-        if n != plen + 12:
+        mav = self.mav
+        key = mav.signing.secret_key
+        if flags == 0:
+            if n != plen + 12:
+                return None
+            end = n
+        elif flags == 1 and key is not None:
+            if n != plen + 25:
+                return None
+            end = n - 13
+        else:
             return None
-        info = self._decode.get(data[7] | data[8] << 8 | data[9] << 16)
+        msgid = data[7] | data[8] << 8 | data[9] << 16
+        info = self._decode.get(msgid)
         if info is None:
             return None
-        crc = data[n - 2] | data[n - 1] << 8
-        if _mcrf4xx(bytes(data[1:n - 2]) + info.extra, 0xFFFF) != crc:
+        crc = data[end - 2] | data[end - 1] << 8
+        if _mcrf4xx(bytes(data[1:end - 2]) + info.extra, 0xFFFF) != crc:
             return None
+        if key is not None:
+            if flags == 0:
+                if msgid not in mav.signing_allowed_ids:
+                    mav.signing_stats.unsigned += 1
+                    return DROPPED
+                mav.signing_stats.unsigned_allowed += 1
+            elif not _verify(mav, data, data[5], data[6]):
+                return DROPPED
+        n = end
         payload = data[10:n - 2]
         if plen < info.size:
             payload = bytes(payload) + bytes(info.size - plen)
@@ -339,15 +377,15 @@ class FastCodec:
                 d[name] = list(t[i:i + k]) if k else t[i]
         d["_fieldnames"] = cls.fieldnames
         d["_type"] = cls.msgname
-        d["_signed"] = False
-        d["_link_id"] = None
+        d["_signed"] = flags == 1
+        d["_link_id"] = data[n] if flags == 1 else None
         d["_instances"] = None
         d["_instance_field"] = cls.instance_field
         d["_instance_offset"] = cls.instance_offset
         d["_msgbuf"] = bytearray(data)
         d["_payload"] = data[10:n - 2]
         d["_crc"] = crc
-        d["_header"] = self._header(info.msgid, 0, 0, plen, data[4], data[5], data[6])
+        d["_header"] = self._header(info.msgid, flags, 0, plen, data[4], data[5], data[6])
         return m
 
 
@@ -382,6 +420,8 @@ def read_messages(conn) -> list | None:
             if not data:
                 break
             m = codec.decode(data) if codec is not None else None
+            if m is DROPPED:
+                continue
             if m is not None:
                 out.append(m)
             else:
@@ -492,6 +532,26 @@ class Transport:
         self._queue: asyncio.Queue | None = None
         self._closed = False
         self._receiver: Callable | None = None
+        self._signing: tuple | None = None
+        self.signing_stats = None
+        """:class:`~pmrac_mav.link.signing.SigningStats` once signing is enabled and the link open."""
+
+    def enable_signing(self, key: bytes | None, *, link_id: int = 0, allow_unsigned=()) -> None:
+        """MAVLink 2 signing on this link (:mod:`pmrac_mav.link.signing`); ``None``: unsigned.
+        Takes effect at :meth:`open` (at once if already open)."""
+        self._signing = None if key is None else (bytes(key), int(link_id), tuple(allow_unsigned))
+        mav = self._signing_mav()
+        if mav is not None and self._signing is not None:
+            self._apply_signing(mav)
+
+    def _signing_mav(self):
+        return None
+
+    def _apply_signing(self, mav) -> None:
+        from .signing import enable_signing
+
+        key, link_id, allow = self._signing
+        self.signing_stats = enable_signing(mav, key, link_id=link_id, allow_unsigned=allow)
 
     def set_receiver(self, callback: Callable | None) -> None:
         """Hand each received message to ``callback(msg)`` as it arrives, instead of queueing it for
@@ -622,7 +682,12 @@ class PymavlinkTransport(Transport):
         except OSError as exc:
             raise TransportClosed(f"cannot open {self.url}: {exc.strerror or exc}") from None
         self._codec = attach_codec(self.conn, FAST_TELEMETRY_IDS)
+        if self._signing is not None:
+            self._apply_signing(self.conn.mav)
         self._attach()
+
+    def _signing_mav(self):
+        return self.conn.mav if self.conn is not None else None
 
     @property
     def local_port(self) -> int:
@@ -683,11 +748,14 @@ class MemoryTransport(Transport):
     def __init__(self, *, source_system: int, source_component: int, tlog: str | Path | None = None):
         super().__init__(source_system=source_system, source_component=source_component, tlog=tlog)
         self.mav = mavlink.MAVLink(None, srcSystem=self.source_system, srcComponent=self.source_component)
-        self._parser = mavlink.MAVLink(None)
-        self._parser.robust_parsing = True
+        self.mav.robust_parsing = True
+        self._parser = self.mav  # one MAVLink object packs and parses, as on a pymavlink connection
         self.peer: MemoryTransport | None = None
         self.filter: Callable[[bytes], bool] | None = None
         """Optional test hook on packets *leaving* this end: return False to drop one."""
+
+    def _signing_mav(self):
+        return self.mav
 
     def _pack(self, msg) -> bytes:
         return msg.pack(self.mav)
