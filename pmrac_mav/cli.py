@@ -10,9 +10,12 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
+import time
 from pathlib import Path
 
+from . import __version__
 from .config.controller import ARCHITECTURES, PARAMETRISATIONS
 from .config.schema import ConfigError
 
@@ -82,6 +85,35 @@ def _event_times(sc) -> list[float]:
     return sorted({e.t_s for e in sc.events})
 
 
+def _progress(args):
+    """A one-line progress printer on stderr (silent with ``--quiet``)."""
+    if getattr(args, "quiet", False):
+        return lambda text: None
+    return lambda text: print(f"pmrac-mav {args.command}: {text}", file=sys.stderr, flush=True)
+
+
+def warm_kernels(sc, cfg, architecture: str = "hierarchical", say=None) -> float:
+    """Load (or, on the first run after a change, compile) the closed-loop kernels before timing.
+
+    Flies the first 0.1 s of ``sc`` once, so the real-time factor of the runs
+    that follow excludes compile and cache-load time. Says "compiling kernels"
+    when the on-disk cache does not hold them yet; returns the seconds spent.
+    """
+    from .jit import is_cached
+    from .sim.runner import closed_loop, simulate
+
+    say = say or (lambda text: None)
+    cold = not is_cached(closed_loop)
+    if cold:
+        say("compiling kernels (first run only, typically 15-60 s)")
+    t0 = time.perf_counter()
+    simulate(sc, architecture, cfg, duration_s=min(0.1, sc.duration_s))
+    dt = time.perf_counter() - t0
+    if cold:
+        say(f"kernels compiled in {dt:.1f} s (cached for later runs)")
+    return dt
+
+
 # --------------------------------------------------------------- commands
 def _check_output_paths(log: str | None = None, plot_dir: str | None = None) -> None:
     """Fail before flying, not after, when an output cannot be written."""
@@ -105,6 +137,8 @@ def cmd_sim(args) -> int:
 
     _check_output_paths(args.log, args.plot)
     sc, cfg = _load(args.scenario, args.config, args.parametrisation, args.seed)
+    say = _progress(args)
+    warm_kernels(sc, cfg, args.controller, say)
     res = simulate(sc, args.controller, cfg, duration_s=args.duration)
     j = result_json(res)
     if args.log:
@@ -123,17 +157,30 @@ def cmd_sim(args) -> int:
 
 
 def compare(scenario_path, adaptive=DEFAULT_ADAPTIVE, controller_path=None, parametrisation=None,
-            seed=None, duration_s=None):
-    """Run the baseline and each adaptive architecture; returns ({arch: json}, {arch: SimResult}, scenario)."""
+            seed=None, duration_s=None, say=None):
+    """Run the baseline and each adaptive architecture; returns ({arch: json}, {arch: SimResult}, scenario).
+
+    ``say`` (optional) receives one progress line per finished run.
+    """
     from .sim.runner import result_json, simulate
 
     sc, cfg = _load(scenario_path, controller_path, parametrisation, seed)
+    say = say or (lambda text: None)
+    warm_kernels(sc, cfg, "hierarchical", say)
     results = {}
     out = {}
-    for arch in ("baseline", *adaptive):
+    archs = ("baseline", *adaptive)
+    walls = []
+    for i, arch in enumerate(archs, 1):
         r = simulate(sc, arch, cfg, duration_s=duration_s)
         results[arch] = r
         out[arch] = result_json(r)
+        walls.append(r.wall_s)
+        sim_s = out[arch]["duration_s"]
+        rtf = out[arch]["realtime_factor"]
+        eta = (len(archs) - i) * sum(walls) / len(walls)
+        say(f"[{i}/{len(archs)}] {arch}: {sim_s:.1f} s simulated in {r.wall_s:.2f} s"
+            + (f" ({rtf:.0f}x real time)" if rtf else "") + (f", ETA {eta:.0f} s" if i < len(archs) and eta >= 1.0 else ""))
     return out, results, sc
 
 
@@ -187,7 +234,7 @@ def cmd_compare(args) -> int:
     adaptive = tuple(args.adaptive) if args.adaptive else DEFAULT_ADAPTIVE
     _check_output_paths(plot_dir=args.plot)
     out, results, sc = compare(args.scenario, adaptive, args.config, args.parametrisation, args.seed,
-                               args.duration)
+                               args.duration, say=_progress(args))
     if args.json:
         print(json.dumps(out))
     elif args.markdown:
@@ -228,11 +275,13 @@ def build_parser() -> argparse.ArgumentParser:
         prog="pmrac-mav",
         description="Quadrotor P-MRAC flight controller with adaptive control allocation, "
                     "and a PX4-like SITL.")
+    p.add_argument("--version", action="version", version=f"pmrac-mav {__version__}")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
 
     def common(sp):
-        sp.add_argument("scenario", help="scenario TOML file (configs/scenarios/...)")
+        sp.add_argument("scenario", help="scenario: a bundled name (hover, thesis_rotor3_wind, ...; an unknown "
+                        "name lists them) or a TOML file")
         sp.add_argument("--config", metavar="FILE", help="controller gains TOML (default: the scenario's, "
                         "else the built-in tuned defaults)")
         sp.add_argument("--parametrisation", choices=PARAMETRISATIONS,
@@ -241,6 +290,7 @@ def build_parser() -> argparse.ArgumentParser:
         sp.add_argument("--duration", type=float, metavar="S", help="simulate only the first S seconds")
         sp.add_argument("--json", action="store_true", help="print one JSON object")
         sp.add_argument("--plot", metavar="DIR", help="write PNG figures to DIR")
+        sp.add_argument("-q", "--quiet", action="store_true", help="no progress lines on stderr")
 
     s = sub.add_parser("sim", help="in-process closed-loop flight of a scenario (no network)")
     common(s)
@@ -277,11 +327,26 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _stdout_gone() -> int:
+    """The reader of stdout went away (``| head``): stop quietly, without a second error at exit."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+    except (OSError, ValueError):
+        pass
+    return EXIT_OK
+
+
 def main(argv=None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except BrokenPipeError:  # --help | head
+        return _stdout_gone()
     try:
         return int(args.func(args) or 0)
+    except BrokenPipeError:
+        return _stdout_gone()
     except (ConfigError, CliError) as exc:
         print(f"pmrac-mav: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
@@ -294,8 +359,6 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         print("pmrac-mav: interrupted", file=sys.stderr)
         return 130
-    except BrokenPipeError:
-        return EXIT_OK
 
 
 if __name__ == "__main__":

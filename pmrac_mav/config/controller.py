@@ -124,7 +124,11 @@ def controller_from_dict(data: dict, file=None) -> ControllerConfig:
 
 
 def load_controller_config(path: str | Path | None) -> ControllerConfig:
-    """Load a controller TOML file; ``None`` gives the defaults."""
+    """Load a controller TOML file (a path or a name, :func:`pmrac_mav.resources.find`);
+    ``None`` gives the defaults."""
     if path is None:
         return ControllerConfig()
+    from ..resources import find_controller
+
+    path = find_controller(path)
     return controller_from_dict(load_toml(path), file=path)

@@ -502,6 +502,13 @@ def _load_vehicle_entry(value: Any, file, base_dir: Path) -> tuple[VehicleConfig
         if not path.is_absolute():
             path = base_dir / path
         path = path.resolve()
+        if not path.is_file() and len(Path(value).parts) == 1:  # a bare name: the config search path
+            from ..resources import find_vehicle
+
+            try:
+                path = find_vehicle(value)
+            except ConfigError:
+                pass
         try:
             return load_vehicle(path), path
         except ConfigError as exc:
@@ -525,6 +532,13 @@ def _resolve_file(value: Any, file, base_dir: Path, key: str) -> Path:
     if not path.is_absolute():
         path = base_dir / path
     path = path.resolve()
+    if not path.is_file() and len(Path(value).parts) == 1:  # a bare name: the config search path
+        from ..resources import find_controller
+
+        try:
+            return find_controller(value)
+        except ConfigError:
+            pass
     if not path.is_file():
         raise ConfigError(file, key, f"no such file {value!r} ({path})")
     return path
@@ -586,8 +600,11 @@ def scenario_from_dict(data: dict, *, file: str | Path | None = None,
 
 
 def load_scenario(path: str | Path) -> ScenarioConfig:
-    """Load and validate a scenario TOML file; every problem is a :class:`ConfigError`."""
-    path = Path(path)
+    """Load and validate a scenario TOML file (a path or a name, :func:`pmrac_mav.resources.find`);
+    every problem is a :class:`ConfigError`."""
+    from ..resources import find_scenario
+
+    path = find_scenario(path)
     return scenario_from_dict(load_toml(path), file=path, base_dir=path.parent)
 
 

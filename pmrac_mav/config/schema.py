@@ -20,10 +20,15 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import tomllib
+import sys
 import typing
 from pathlib import Path
 from typing import Any
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # Python 3.10: the same parser, from PyPI
+    import tomli as tomllib
 
 
 class ConfigError(ValueError):
@@ -184,6 +189,8 @@ def load_toml(path: str | Path) -> dict:
         raise ConfigError(path, "<file>", "is a directory, expected a TOML file") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(path, "<toml>", f"malformed TOML: {exc}") from None
+    except RecursionError:
+        raise ConfigError(path, "<toml>", "malformed TOML: nested too deeply") from None
     except UnicodeDecodeError:
         raise ConfigError(path, "<file>", "not a UTF-8 text file") from None
 

@@ -100,6 +100,13 @@ def vehicle_from_dict(data: dict, file=None) -> VehicleConfig:
     return build(VehicleConfig, data, file=file)
 
 
-def load_vehicle(path: str | Path) -> VehicleConfig:
-    """Load and validate a vehicle TOML file (top-level keys are the fields)."""
+def load_vehicle(path: str | Path | None = None) -> VehicleConfig:
+    """Load and validate a vehicle TOML file (top-level keys are the fields).
+
+    ``path`` is a file or a name (:func:`pmrac_mav.resources.find`); ``None``
+    is the default vehicle.
+    """
+    from ..resources import find_vehicle
+
+    path = find_vehicle(path)
     return vehicle_from_dict(load_toml(path), file=path)
