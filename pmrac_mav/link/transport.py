@@ -665,6 +665,15 @@ class PymavlinkTransport(Transport):
         self._codec: FastCodec | None = None
         self._fd: int | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
+        self._peer = None
+        self._udp = False
+        self.foreign_datagrams = 0
+        """UDP datagrams dropped because they came from another address than the locked peer."""
+
+    @property
+    def peer(self):
+        """The address :meth:`lock_peer` locked onto (None before / on stream links)."""
+        return self._peer
 
     async def open(self) -> None:
         self._ensure_queue()
@@ -682,6 +691,7 @@ class PymavlinkTransport(Transport):
         except OSError as exc:
             raise TransportClosed(f"cannot open {self.url}: {exc.strerror or exc}") from None
         self._codec = attach_codec(self.conn, FAST_TELEMETRY_IDS)
+        self._udp = isinstance(self.conn, mavutil.mavudp)
         if self._signing is not None:
             self._apply_signing(self.conn.mav)
         self._attach()
@@ -697,9 +707,51 @@ class PymavlinkTransport(Transport):
         self._fd = connection_fd(self.conn)
         self._loop.add_reader(self._fd, self._on_readable)
 
+    def lock_peer(self, addr) -> None:
+        """Talk only to ``addr`` from now on (UDP): datagrams from any other address are dropped
+        (counted in ``foreign_datagrams``) and everything is sent to it alone. pymavlink's own UDP
+        server sends every packet to every address it ever heard from, so 300 junk senders turn
+        one setpoint into 300 datagrams; this is the companion's defence. No effect on stream links."""
+        if addr is None or self._peer is not None or not isinstance(self.conn, mavutil.mavudp):
+            return
+        self._peer = addr
+        if self.conn.udp_server:
+            self.conn.clients = {addr}
+            self.conn.clients_last_alive = {addr: time.time()}
+
+    def _read_udp(self) -> list:
+        conn = self.conn
+        sock = conn.port
+        codec = self._codec
+        peer = self._peer
+        out = []
+        for _ in range(256):  # bounded so a flood cannot starve the loop
+            try:
+                data, addr = sock.recvfrom(65535)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError:  # e.g. ICMP port unreachable from an earlier send
+                break
+            if peer is not None and addr != peer:
+                self.foreign_datagrams += 1
+                continue
+            m = codec.decode(data)
+            if m is DROPPED:
+                continue
+            msgs = [m] if m is not None else _parse(conn, data)
+            if not msgs:
+                continue
+            if peer is None and conn.udp_server and addr not in conn.clients and len(conn.clients) < 16:
+                conn.clients.add(addr)  # before the lock: answer (heartbeats) whoever speaks MAVLink
+                conn.clients_last_alive[addr] = time.time()
+            for m in msgs:
+                m.src_addr = addr
+            out.extend(msgs)
+        return out
+
     def _on_readable(self) -> None:
         t_rx = time.perf_counter()
-        msgs = read_messages(self.conn)
+        msgs = self._read_udp() if self._udp else read_messages(self.conn)
         if msgs is None:  # stream peer went away
             self._detach()
             self._closed = True
@@ -717,9 +769,16 @@ class PymavlinkTransport(Transport):
         return self._codec.pack(msg)
 
     def _write(self, packet: bytes) -> None:
-        if self.conn is None:
+        conn = self.conn
+        if conn is None:
             raise TransportClosed("transport not open")
-        self.conn.write(packet)
+        if self._peer is not None and conn.udp_server:
+            try:
+                conn.port.sendto(packet, self._peer)
+            except OSError:
+                pass  # as pymavlink: a UDP send error is a lost datagram, not a dead link
+            return
+        conn.write(packet)
 
     def _detach(self) -> None:
         if self._fd is not None and self._loop is not None:
