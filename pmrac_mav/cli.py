@@ -120,8 +120,8 @@ def _check_output_paths(log: str | None = None, plot_dir: str | None = None) -> 
     try:
         if log:
             p = Path(log)
-            if p.suffix not in (".csv", ".npz"):
-                raise CliError(f"{log}: the log must end in .csv or .npz")
+            if p.suffix not in (".csv", ".npz", ".ulg"):
+                raise CliError(f"{log}: the log must end in .csv, .npz or .ulg")
             p.parent.mkdir(parents=True, exist_ok=True)
             with p.open("a"):
                 pass
@@ -296,7 +296,8 @@ def build_parser() -> argparse.ArgumentParser:
     common(s)
     s.add_argument("--controller", choices=ARCHITECTURES, default="hierarchical",
                    help="controller architecture (default: hierarchical)")
-    s.add_argument("--log", metavar="FILE", help="write the flight log (.csv or .npz)")
+    s.add_argument("--log", metavar="FILE", help="write the flight log (.csv, .npz, or .ulg for "
+                   "Flight Review / PlotJuggler)")
     s.add_argument("--fail-on-crash", action="store_true", help="exit status 1 if the vehicle crashed")
     s.set_defaults(func=cmd_sim)
 

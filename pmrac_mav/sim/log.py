@@ -1,8 +1,16 @@
 """Flight log: one row per outer-loop tick, columns documented in :data:`LOG_COLUMNS`.
 
-Saved as CSV (``# key: value`` metadata lines, then a header row) or NPZ
-(``data`` 2-D array, ``columns``, ``meta`` JSON), chosen by the file suffix.
-Both load back with :meth:`FlightLog.load`.
+Saved as CSV (``# key: value`` metadata lines, then a header row), NPZ
+(``data`` 2-D array, ``columns``, ``meta`` JSON) or ULog (``.ulg``, PX4's log
+format, topics of :data:`pmrac_mav.logs.ulog.FLIGHT_TOPICS`: Flight Review,
+PlotJuggler and pyulog open it), chosen by the file suffix.  All three load
+back with :meth:`FlightLog.load` (ULog needs ``pyulog``).
+
+:data:`LOG_COLUMNS` is the one column vocabulary of the project's logs: the
+in-process simulator's log, the companion's log (these columns plus its own)
+and the SITL's truth log use these names for the same quantities.
+:data:`COLUMN_ALIASES` maps older truth-log names onto it, so
+``pmrac-mav plot`` reads either.
 """
 
 from __future__ import annotations
@@ -43,6 +51,15 @@ LOG_COLUMNS: tuple[tuple[str, str], ...] = tuple(
 )
 COLUMN_NAMES = tuple(c for c, _ in LOG_COLUMNS)
 IDX = {c: i for i, c in enumerate(COLUMN_NAMES)}
+COLUMN_ALIASES: dict[str, str] = {
+    **{f"pos_{a}_m": f"pos_{a}" for a in NED},
+    **{f"vel_{a}_m_s": f"vel_{a}" for a in NED},
+    **{f"wind_{a}_m_s": f"wind_{a}" for a in NED},
+    **{f"lambda_{i}": f"lambda_true_{i}" for i in ROTORS},
+    **{f"thrust_{i}_n": f"thrust_act_{i}" for i in ROTORS},
+}
+"""Names used by earlier SITL truth logs -> the vocabulary of :data:`LOG_COLUMNS`."""
+SUFFIXES = (".csv", ".npz", ".ulg")
 
 
 @kernel
@@ -106,7 +123,9 @@ class FlightLog:
     def save(self, path: str | Path) -> Path:
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        if path.suffix == ".npz":
+        if path.suffix == ".ulg":
+            self._save_ulog(path)
+        elif path.suffix == ".npz":
             np.savez_compressed(path, data=self.data, columns=np.array(self.columns),
                                 meta=json.dumps(self.meta))
         else:
@@ -118,9 +137,56 @@ class FlightLog:
                 fh.flush()
         return path
 
+    def _save_ulog(self, path: Path) -> None:
+        from ..logs.ulog import FlightULog
+
+        info = {k: str(v) for k, v in self.meta.items() if k.isidentifier()}
+        if "scenario" in info:
+            info["pmrac_scenario"] = info.pop("scenario")
+        with FlightULog(path, columns=self.columns, info=info) as ul:
+            idx = self._idx
+            for row in self.data:
+                ul.write_row(int(round(float(row[idx["t_s"]]) * 1e6)),
+                             lambda c, d, row=row: float(row[idx[c]]) if c in idx else d)
+
+    @classmethod
+    def _load_ulog(cls, path: Path) -> "FlightLog":
+        try:
+            from pyulog import ULog
+        except ImportError:
+            raise ValueError("reading ULog needs pyulog (pip install pyulog)") from None
+        from ..logs.ulog import FLIGHT_TOPICS
+
+        try:
+            ul = ULog(str(path))
+        except Exception as exc:  # pyulog raises bare exceptions on corrupt files
+            raise ValueError(f"not a readable ULog file ({exc})") from None
+        data = {d.name: d.data for d in ul.data_list if d.multi_id == 0}
+        spec = dict(FLIGHT_TOPICS)
+        first = next((n for n in spec if n in data), None)
+        if first is None:
+            raise ValueError("no pmrac-mav topics in this ULog file")
+        t = np.asarray(data[first]["timestamp"], dtype=float)
+        cols, arrays = ["t_s"], [t / 1e6]
+        for name, fields in spec.items():
+            if name not in data or len(data[name]["timestamp"]) != len(t):
+                continue
+            for fname, _, columns in fields:
+                for i, c in enumerate(columns):
+                    key = fname if len(columns) == 1 else f"{fname}[{i}]"
+                    if key in data[name]:
+                        cols.append(c)
+                        arrays.append(np.asarray(data[name][key], dtype=float))
+        meta = {k: v for k, v in ul.msg_info_dict.items() if isinstance(v, (str, int, float))}
+        if "pmrac_scenario" in meta:
+            meta["scenario"] = meta.pop("pmrac_scenario")
+        return cls(np.column_stack(arrays), meta, cols)
+
     @classmethod
     def load(cls, path: str | Path) -> "FlightLog":
         path = Path(path)
+        if path.suffix == ".ulg":
+            return cls._load_ulog(path)
         if path.suffix == ".npz":
             with np.load(path, allow_pickle=False) as z:
                 return cls(z["data"], json.loads(str(z["meta"])), [str(c) for c in z["columns"]])
@@ -131,6 +197,6 @@ class FlightLog:
                 k, _, v = line[1:].partition(":")
                 meta[k.strip()] = v.strip()
                 line = fh.readline()
-            columns = line.strip().split(",")
+            columns = [COLUMN_ALIASES.get(c, c) for c in line.strip().split(",")]
             data = np.loadtxt(fh, delimiter=",", ndmin=2)
         return cls(data, meta, columns)
