@@ -19,8 +19,9 @@ from pmrac_mav.config.sensors import SensorsConfig
 from pmrac_mav.config.vehicle import load_vehicle
 from pmrac_mav.controller import Controller
 from pmrac_mav.core import layout as L
+from pmrac_mav.link.autopilot import AckResult, CommandKind
 from pmrac_mav.runtime.companion import (
-    CommandFailed, CommandTimeout, Companion, CompanionCore, CompanionLog, ConnectionTimeout, RuntimeConfig,
+    CommandFailed, CommandTimeout, Companion, CompanionCore, CompanionLog, ConnectionTimeout, Phase, RuntimeConfig,
     warm_up,
 )
 from pmrac_mav.link.transport import (
@@ -200,7 +201,8 @@ async def test_handshake_takeoff_and_hover(vehicle_cfg, warm_controller, tmp_pat
     tl.close()
     assert {"ATTITUDE_QUATERNION", "SET_ACTUATOR_CONTROL_TARGET", "COMMAND_ACK", "HEARTBEAT"} <= kinds
     # nothing left running
-    assert rig.task.done() and rig.core.phase == "exiting"
+    assert rig.task.done() and rig.core.phase is Phase.DONE
+    assert [(a, b) for _, a, b, _ in rig.core.transitions][-2:] == [("flying", "exiting"), ("exiting", "done")]
 
 
 async def test_lockstep_flight_is_deterministic(vehicle_cfg, warm_controller, tmp_path):
@@ -239,14 +241,17 @@ async def test_stale_attitude_freezes_adaptation_stops_setpoints_and_asks_hold(v
     assert rig.ctrl.S[L.S_FROZEN] == 1.0
     assert rig.mode_commands()[-1] == (PX4_MAIN_AUTO, PX4_AUTO_LOITER)
     n_sp = len(rig.companion_sent("SET_ACTUATOR_CONTROL_TARGET"))
-    rig.polling = True  # telemetry is back: still no motor commands (latched)
-    await rig.until(lambda: rig.sitl.custom_mode == PX4_MODE_HOLD, "autopilot in HOLD")
-    t = rig.sitl.t_s
-    await rig.until(lambda: rig.sitl.t_s > t + 1.0, "1 s more")
+    # a rejected (NaN) attitude sample is no longer answered with the previous command either
+    rig.feed_as(M.MAVLink_attitude_quaternion_message(int(rig.core.latest_time_s * 1000) + 5, float("nan"),
+                                                      0, 0, 0, 0, 0, 0, [0] * 4))
+    rig.polling = True  # telemetry is back: still no motor commands (latched); HOLD acked: the run ends
+    res = await asyncio.wait_for(rig.task, WAIT_S)
+    assert rig.sitl.custom_mode == PX4_MODE_HOLD
     assert len(rig.companion_sent("SET_ACTUATOR_CONTROL_TARGET")) == n_sp
+    assert rig.core.counters["setpoints_withheld"] >= 1
     assert rig.sitl.plant.truth().pos_ned_m[2] < -1.0  # the autopilot's hold controller flies it
-    res = await rig.stop()
-    assert res.safety_hold and res.exit_status == 3
+    assert res.safety_hold and res.exit_status == 3 and res.reason.startswith("safety hold")
+    await rig.stop()
 
 
 async def test_stale_position_on_message_time(vehicle_cfg, warm_controller):
@@ -314,12 +319,12 @@ async def test_autopilot_leaving_offboard_is_noticed_and_logged(vehicle_cfg, war
     await rig.fly_to_hover()
     rig.sitl._set_mode(PX4_MODE_HOLD, "test: pilot took over")
     await rig.until(lambda: rig.core.counters["offboard_left"] == 1, "offboard left noticed")
-    await rig.until(lambda: rig.core._paused, "paused")
+    await rig.until(lambda: rig.core.paused, "paused")
     assert rig.ctrl.S[L.S_FROZEN] == 1.0
     assert any("left OFFBOARD" in m for m in rig.messages)
     assert not rig.core.safety_hold  # not a safety event: the stream goes on so OFFBOARD can resume
     rig.sitl._set_mode(PX4_MODE_OFFBOARD, "test: back")
-    await rig.until(lambda: not rig.core._paused, "resumed")
+    await rig.until(lambda: not rig.core.paused, "resumed")
     assert rig.ctrl.S[L.S_FROZEN] == 0.0
     await rig.stop()
 
@@ -338,7 +343,8 @@ async def test_offboard_refused_is_retried_then_a_typed_error(vehicle_cfg, warm_
     await rig.start()
     with pytest.raises(CommandFailed) as err:
         await asyncio.wait_for(rig.task, WAIT_S)
-    assert err.value.command == M.MAV_CMD_DO_SET_MODE and err.value.result == M.MAV_RESULT_DENIED
+    assert err.value.kind is CommandKind.OFFBOARD and err.value.result is AckResult.DENIED
+    assert "refused SET_MODE(OFFBOARD): denied" in str(err.value)
     assert len(rig.mode_commands()) == 3
     rig._driver.cancel()
     assert not rig.sitl.armed
@@ -355,13 +361,39 @@ async def test_unanswered_arm_times_out_with_a_typed_error(vehicle_cfg, warm_con
     rig._driver.cancel()
 
 
+async def test_one_old_timestamp_frame_is_an_outlier_not_a_clock_reset(vehicle_cfg, warm_controller):
+    rig = Rig(vehicle_cfg, warm_controller)
+    await rig.fly_to_hover()
+    rig.polling = False
+    await asyncio.sleep(0.05)
+    t_last = rig.core.latest_time_s
+    nan = float("nan")
+    rig.feed_as(M.MAVLink_attitude_quaternion_message(100, 1, 0, 0, 0, 0, 0, 0, [0] * 4))    # one old frame
+    rig.feed_as(M.MAVLink_local_position_ned_message(100, 0, 0, -2, 0, 0, 0))
+    for k in range(20):  # NaN frames from the past or the future do not move the clock either
+        rig.feed_as(M.MAVLink_attitude_quaternion_message(200 + k, nan, 0, 0, 0, 0, 0, 0, [0] * 4))
+        rig.feed_as(M.MAVLink_attitude_quaternion_message(int(t_last * 1000) + 5000 + k, nan, 0, 0, 0, 0, 0, 0,
+                                                          [0] * 4))
+    await rig.until(lambda: rig.core.counters["rejected_nonfinite"] >= 40, "rejections")
+    assert not rig.core.safety_hold and rig.core.counters["time_resets"] == 0
+    assert rig.core.counters["time_outliers"] == 2 and rig.core.latest_time_s == t_last
+    rig.polling = True
+    t = rig.sitl.t_s
+    await rig.until(lambda: rig.sitl.t_s > t + 0.5, "0.5 s more flight")
+    assert rig.core.flying and not rig.core.safety_hold
+    res = await rig.stop()
+    assert not res.safety_hold and res.exit_status == 0
+
+
 async def test_autopilot_clock_reset_in_flight_is_a_safety_hold(vehicle_cfg, warm_controller):
     rig = Rig(vehicle_cfg, warm_controller)
     await rig.fly_to_hover()
     rig.polling = False
     await asyncio.sleep(0.05)
-    rig.feed_as(M.MAVLink_attitude_quaternion_message(100, 1, 0, 0, 0, 0, 0, 0, [0] * 4))  # t = 0.1 s
+    n = rig.cfg.clock_reset_samples
+    for k in range(n):  # a rebooted autopilot: consistent samples on a new clock
+        rig.feed_as(M.MAVLink_attitude_quaternion_message(100 + 4 * k, 1, 0, 0, 0, 0, 0, 0, [0] * 4))
     await rig.until(lambda: rig.core.safety_hold, "safety hold")
-    assert rig.core.counters["time_resets"] == 1
+    assert rig.core.counters["time_resets"] == 1 and rig.core.counters["time_outliers"] == n - 1
     rig.polling = True
     await rig.stop()

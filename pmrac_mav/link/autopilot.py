@@ -79,7 +79,7 @@ class AttitudeSample(NamedTuple):
 
     @property
     def t_s(self) -> float:
-        return self.t_us * 1e-6
+        return self.t_us / 1e6
 
 
 class PositionSample(NamedTuple):
@@ -90,7 +90,7 @@ class PositionSample(NamedTuple):
 
     @property
     def t_s(self) -> float:
-        return self.t_us * 1e-6
+        return self.t_us / 1e6
 
 
 class VehicleStatus(NamedTuple):

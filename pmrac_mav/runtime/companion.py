@@ -1,52 +1,68 @@
 """The companion-computer flight controller process (INTERFACES §1).
 
-Two layers, so the MAVLink logic is testable without sockets or sleeping:
+Two layers, so the flight logic is testable without sockets or sleeping:
 
-- :class:`CompanionCore` is synchronous and does no I/O: ``handle(msg, wall_s)``
-  for every received message and ``tick(wall_s)`` every few milliseconds; what
-  it wants sent accumulates in ``outbox``. It is the "module around the
-  control law" of STYLE §1: it converts MAVLink messages to plain typed state,
-  checks them (sender, finiteness, ranges, staleness), drives the PX4
-  handshake and calls the :class:`pmrac_mav.controller.Controller`.
-- :class:`Companion` is the asyncio shell around it: one receive loop, a
-  1 Hz heartbeat task, a ticker task, signal handling, logs, clean shutdown.
+- :class:`CompanionCore` is synchronous and does no I/O: ``handle(sample, wall_s)``
+  for every sample from the autopilot and ``tick(wall_s)`` every few
+  milliseconds; what it wants sent accumulates in ``outbox``. It speaks only
+  the neutral types of :mod:`pmrac_mav.link.autopilot` (attitude/position
+  samples, vehicle status, acks in; motor or rates commands and vehicle
+  commands out), so it does not know whether MAVLink or DDS carries them. It
+  checks the samples (finiteness, ranges, staleness, clock), drives the PX4
+  handshake through an explicit state machine (:class:`Phase`, one logged
+  transition method) and calls the :class:`pmrac_mav.controller.Controller`.
+- :class:`Companion` is the asyncio shell around it over an
+  :class:`~pmrac_mav.link.autopilot.AutopilotLink` (a bare MAVLink
+  :class:`~pmrac_mav.link.transport.Transport` is wrapped in a
+  :class:`~pmrac_mav.link.autopilot.MavlinkAutopilot`): the link's receive
+  callback, a ticker task, signal handling, logs, clean shutdown.
 
 Loops and time. The inner loop (attitude, rates, allocation) runs on every
-``ATTITUDE_QUATERNION``; the outer (position) loop once per
-``LOCAL_POSITION_NED``, at the next attitude sample (the same instant: the
-SITL sends position before attitude) and with that sample's attitude, so a
-control tick is the in-process simulator's (landed flag, outer, inner). The
-controller's ``dt`` comes from the messages' ``time_boot_ms``, never from
-arrival times, and each motor setpoint carries the time of the attitude
-sample it answers (``time_usec``), which is what a lockstep simulator waits
-for. Everything that changes the flight (handshake
-steps, reference time, estimate publishing, position staleness) is decided
-on message time inside ``handle``, in message order, so a lockstep run is
-reproducible; wall time is used only for the connection timeout, command
-retries and the "no telemetry at all" check.
+attitude sample; the outer (position) loop once per position sample, at the
+next attitude sample (the same instant: the SITL sends position before
+attitude) and with that sample's attitude, so a control tick is the in-process
+simulator's (landed flag, outer, inner). The controller's ``dt`` comes from
+the samples' autopilot timestamps, never from arrival times, and each motor
+setpoint carries the time of the attitude sample it answers, which is what a
+lockstep simulator waits for. Everything that changes the flight (handshake
+steps, reference time, estimate publishing, position staleness) is decided on
+message time inside ``handle``, in message order, so a lockstep run is
+reproducible; wall time is used only for the connection and heartbeat
+timeouts, command retries, the "no telemetry at all" check and setpoint gaps.
 
 Handshake, as PX4 expects: wait for the autopilot's heartbeat; request the
-stream rates (``SET_MESSAGE_INTERVAL``, acked); answer every attitude sample
-with a motor setpoint (motors idle) for ``stream_before_offboard_s``; then
-``DO_SET_MODE`` OFFBOARD and ``COMPONENT_ARM_DISARM`` (each acked, retried,
-with a typed error on refusal or timeout). Without ``--offboard``/``--arm``
-it waits for an operator to do the same from a ground station. Flying
-starts when the vehicle is armed in OFFBOARD: the reference is a
-minimum-jerk climb from where the vehicle is to the start of the reference
-trajectory (hover point), then the trajectory, with its time zero at the
-first position sample after that (the first instant the companion can
-answer armed; the SITL starts a scenario timeline there too, so reference,
+stream rates (acked); answer every attitude sample with a motor setpoint
+(motors idle) for ``stream_before_offboard_s``; then OFFBOARD and ARM (each
+acked, retried, with a typed error on refusal or timeout). Without
+``--offboard``/``--arm`` it waits for an operator to do the same from a
+ground station. Flying starts when the vehicle is armed in OFFBOARD: the
+reference is a minimum-jerk climb from where the vehicle is to the start of
+the reference trajectory (hover point), then the trajectory, with its time
+zero at the first position sample after that (the first instant the companion
+can answer armed; the SITL starts a scenario timeline there too, so reference,
 events and the in-process simulator share one clock). ``flight_duration_s``
 ends the run at that reference time.
 
 Safety at the edge:
 
-- telemetry from any other system or component is ignored (counted);
-- non-finite or out-of-range samples are rejected (counted); the previous
-  motor command is repeated for a rejected attitude sample;
-- stale attitude (wall clock) or stale position (message time, or wall
-  clock) while flying: adaptation frozen, motor setpoints stop, the autopilot
-  is asked to HOLD; latched until the process ends (exit status 2);
+- samples from anything but the autopilot the link locked onto never get here
+  (the link counts them); non-finite or out-of-range samples are rejected
+  (counted) and move neither the clock nor the staleness timers; the previous
+  motor command is repeated for a rejected attitude sample (never after a hold);
+- a sample more than 1 s behind the last one is an outlier (dropped, counted);
+  only ``clock_reset_samples`` consecutive, mutually consistent such samples
+  declare an autopilot clock reset (reboot): start over on the new clock, and
+  in flight a safety hold; warnings are rate-limited;
+- stale attitude (wall clock) or stale position (message time, or wall clock)
+  while flying: safety hold — adaptation frozen, no motor setpoint leaves the
+  companion any more, the autopilot is asked to HOLD; the run then ends with
+  exit status 3;
+- a gap between two answered attitude samples longer than ``setpoint_gap_s``
+  (the autopilot flew without our setpoints): adaptation frozen for
+  ``gap_recovery_s`` of message time, so the estimator never learns from
+  thrusts that were not applied;
+- no autopilot heartbeat for ``heartbeat_timeout_s``: the run ends with a
+  one-line error (exit status 1), whatever ``--duration`` says;
 - the autopilot leaving OFFBOARD (or disarming) is noticed from its
   heartbeat and logged; the controller then holds the current position with
   adaptation frozen and keeps streaming, so OFFBOARD can be re-engaged.
@@ -55,139 +71,85 @@ Safety at the edge:
 from __future__ import annotations
 
 import asyncio
+import enum
 import math
 import signal
 import sys
 import time
 from collections import Counter, deque
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 
-from ..config.schema import build, load_toml, param
 from ..config.scenario import HoverReference, InitialConfig
-from ..model.trajectory import Trajectory
 from ..core.mathk import quat_to_euler
-from ..link.transport import (
-    AUTOPILOT_COMPONENT_ID, DO_SET_MODE_BASE, PX4_AUTO_LAND, PX4_AUTO_LOITER, PX4_MAIN_AUTO,
-    PX4_MAIN_OFFBOARD, PX4_MODE_OFFBOARD, Transport, TransportClosed, is_armed, mavlink as M,
-    px4_mode_name,
+from ..link.autopilot import (
+    AckResult, ActuatorStatus, AttitudeSample, AutopilotLink, Command, CommandAck, CommandKind, EstimateValues,
+    LandedState, MavlinkAutopilot, MotorCommand, PositionSample, RatesThrustCommand, StatusText, VehicleStatus,
+)
+from ..link.transport import Transport, TransportClosed
+from ..model.trajectory import Trajectory
+from .commands import (  # noqa: F401 - re-exported: the runtime's typed errors
+    CommandFailed, CommandSender, CommandTimeout, CompanionError, ConnectionTimeout, LinkLost, Pending,
+)
+from .companion_log import CompanionLog  # noqa: F401 - re-exported
+from .config import (  # noqa: F401 - re-exported defaults
+    DEFAULT_ATTITUDE_TIMEOUT_S, DEFAULT_COMMAND_RETRIES, DEFAULT_COMMAND_TIMEOUT_S, DEFAULT_CONNECT_TIMEOUT_S,
+    DEFAULT_ESTIMATES_HZ, DEFAULT_HEARTBEAT_TIMEOUT_S, DEFAULT_HOVER_ALT_M, DEFAULT_INNER_HZ, DEFAULT_OUTER_HZ,
+    DEFAULT_POSITION_TIMEOUT_S, DEFAULT_STATE_HZ, DEFAULT_STREAM_BEFORE_OFFBOARD_S, DEFAULT_TAKEOFF_S,
+    RuntimeConfig, runtime_config_from_toml,
 )
 
-# --------------------------------------------------------------------------- defaults
-DEFAULT_INNER_HZ = 250.0
-DEFAULT_OUTER_HZ = 50.0
-DEFAULT_ESTIMATES_HZ = 5.0
-DEFAULT_STATE_HZ = 10.0
-DEFAULT_CONNECT_TIMEOUT_S = 30.0
-DEFAULT_COMMAND_TIMEOUT_S = 1.0
-DEFAULT_COMMAND_RETRIES = 5
-DEFAULT_STREAM_BEFORE_OFFBOARD_S = 1.0
-DEFAULT_ATTITUDE_TIMEOUT_S = 0.5
-DEFAULT_POSITION_TIMEOUT_S = 0.5
-DEFAULT_TAKEOFF_S = 4.0
-DEFAULT_HOVER_ALT_M = 2.0
 TICK_S = 0.02
-HEARTBEAT_PERIOD_S = 1.0
+CLOCK_JUMP_S = 1.0
+"""A sample this far behind the last accepted one is not a reordering: an outlier or a clock reset."""
+WARN_EVERY_S = 5.0
+"""At most one warning of a kind per this much wall time (the rest are counted)."""
 
 
-# --------------------------------------------------------------------------- errors
-class CompanionError(RuntimeError):
-    """Base class of the runtime's typed errors (one line, for the CLI)."""
+# --------------------------------------------------------------------------- the state machine
+class Phase(str, enum.Enum):
+    """Where the companion is in its flight (``phase == "flying"`` works too: a str enum)."""
+
+    CONNECTING = "connecting"        # waiting for the autopilot's heartbeat
+    CONFIGURING = "configuring"      # stream rates requested, waiting for acks
+    STREAMING = "streaming"          # idle setpoints, before OFFBOARD
+    OFFBOARD_WAIT = "offboard_wait"  # OFFBOARD asked
+    ARM_WAIT = "arm_wait"            # ARM asked
+    READY = "ready"                  # OFFBOARD (and armed if asked): flying as soon as both hold
+    FLYING = "flying"                # armed in OFFBOARD: tracking the reference
+    PAUSED = "paused"                # flew, then not armed in OFFBOARD: holding here, adaptation frozen
+    SAFETY_HOLD = "safety_hold"      # latched: no setpoints, HOLD asked
+    EXITING = "exiting"              # exit command (land/hold) sent, no more setpoints
+    DONE = "done"                    # the run is over (link closed)
 
 
-class ConnectionTimeout(CompanionError):
-    """No autopilot heartbeat within the connection timeout."""
+_ALLOWED = {
+    Phase.CONNECTING: {Phase.CONFIGURING},
+    Phase.CONFIGURING: {Phase.STREAMING},
+    Phase.STREAMING: {Phase.OFFBOARD_WAIT, Phase.ARM_WAIT, Phase.READY, Phase.FLYING},
+    Phase.OFFBOARD_WAIT: {Phase.ARM_WAIT, Phase.READY, Phase.FLYING},
+    Phase.ARM_WAIT: {Phase.READY, Phase.FLYING},
+    Phase.READY: {Phase.FLYING, Phase.ARM_WAIT},
+    Phase.FLYING: {Phase.PAUSED, Phase.SAFETY_HOLD},
+    Phase.PAUSED: {Phase.FLYING, Phase.SAFETY_HOLD},
+    Phase.SAFETY_HOLD: set(),
+    Phase.EXITING: set(),
+    Phase.DONE: set(),
+}
+for _p in Phase:  # every phase can end
+    if _p is not Phase.DONE:
+        _ALLOWED[_p] |= {Phase.EXITING, Phase.DONE}
+_IN_FLIGHT = frozenset({Phase.FLYING, Phase.PAUSED})
+_NO_SETPOINTS = frozenset({Phase.SAFETY_HOLD, Phase.EXITING, Phase.DONE})
+_NO_SAMPLES = frozenset({Phase.CONNECTING, Phase.CONFIGURING, Phase.DONE})
 
 
-class CommandFailed(CompanionError):
-    """The autopilot refused a command (``COMMAND_ACK`` result not ACCEPTED)."""
-
-    def __init__(self, name: str, command: int, result: int):
-        self.name, self.command, self.result = name, command, result
-        res = _RESULT_NAMES.get(result, str(result))
-        super().__init__(f"autopilot refused {name} (MAV_CMD {command}): {res}")
+class TransitionError(RuntimeError):
+    """A phase change the state machine does not allow (a programming error)."""
 
 
-class CommandTimeout(CompanionError):
-    """No ``COMMAND_ACK`` after all retries."""
-
-    def __init__(self, name: str, command: int, tries: int, timeout_s: float):
-        self.name, self.command = name, command
-        super().__init__(f"no COMMAND_ACK for {name} (MAV_CMD {command}) after {tries} tries "
-                         f"of {timeout_s:g} s")
-
-
-_RESULT_NAMES = {v: k for k, v in vars(M).items() if k.startswith("MAV_RESULT_") and isinstance(v, int)}
-
-
-# --------------------------------------------------------------------------- configuration
-@dataclass(frozen=True, kw_only=True)
-class RuntimeConfig:
-    """Settings of the companion process (TOML table ``[runtime]`` of ``--config``, or CLI flags)."""
-
-    system_id: int = param(1, lo=1, hi=255, doc="our MAVLink system id (the vehicle's)")
-    component_id: int = param(191, lo=1, hi=255, doc="our component id (MAV_COMP_ID_ONBOARD_COMPUTER)")
-    target_system: int = param(0, lo=0, hi=255, doc="autopilot system id; 0 = the first one heard")
-    inner_hz: float = param(DEFAULT_INNER_HZ, unit="Hz", lo=10.0, hi=2000.0,
-                            doc="ATTITUDE_QUATERNION rate requested (inner loop)")
-    outer_hz: float = param(DEFAULT_OUTER_HZ, unit="Hz", lo=1.0, hi=1000.0,
-                            doc="LOCAL_POSITION_NED rate requested (outer loop)")
-    estimates_hz: float = param(DEFAULT_ESTIMATES_HZ, unit="Hz", lo=0.0, hi=100.0,
-                                doc="NAMED_VALUE_FLOAT estimates rate (message time; 0 = off)")
-    actuator_group: int = param(0, lo=0, hi=3, doc="SET_ACTUATOR_CONTROL_TARGET group_mlx")
-    actuator_range: str = param("unit", choices=("unit", "symmetric"),
-                                doc="unit: controls 0..1; symmetric: -1..1 (2c - 1)")
-    connect_timeout_s: float = param(DEFAULT_CONNECT_TIMEOUT_S, unit="s", lo=0.1, hi=3600.0,
-                                     doc="wait this long for the autopilot heartbeat")
-    command_timeout_s: float = param(DEFAULT_COMMAND_TIMEOUT_S, unit="s", lo=0.05, hi=60.0,
-                                     doc="wait for each COMMAND_ACK")
-    command_retries: int = param(DEFAULT_COMMAND_RETRIES, lo=1, hi=100, doc="tries per command")
-    stream_before_offboard_s: float = param(DEFAULT_STREAM_BEFORE_OFFBOARD_S, unit="s", lo=0.0, hi=60.0,
-                                            doc="stream setpoints this long (message time) before OFFBOARD")
-    attitude_timeout_s: float = param(DEFAULT_ATTITUDE_TIMEOUT_S, unit="s", lo=0.01, hi=3600.0,
-                                      doc="no attitude sample for this long (wall clock) = stale")
-    position_timeout_s: float = param(DEFAULT_POSITION_TIMEOUT_S, unit="s", lo=0.01, hi=3600.0,
-                                      doc="position older than this (message time, or wall clock) = stale")
-    lockstep: bool = param(False, doc="the autopilot is a lockstep simulator: judge staleness on "
-                                      "message time only (wall-clock limits become 30x longer)")
-    arm: bool = param(False, doc="arm the vehicle after entering OFFBOARD")
-    offboard: bool = param(False, doc="switch the autopilot to OFFBOARD after streaming")
-    duration_s: float = param(0.0, unit="s", lo=0.0, hi=1e6,
-                              doc="stop after this much autopilot time from the first sample (0 = run until stopped)")
-    flight_duration_s: float = param(0.0, unit="s", lo=0.0, hi=1e6,
-                                     doc="stop after this much reference time from the start of the flight "
-                                         "(scenario time; 0 = no limit)")
-    on_exit: str = param("land", choices=("land", "hold", "none"), doc="what to ask the autopilot on exit")
-    takeoff_s: float = param(DEFAULT_TAKEOFF_S, unit="s", lo=0.5, hi=120.0,
-                             doc="minimum-jerk climb from the current position to the reference start")
-    hover_alt_m: float = param(DEFAULT_HOVER_ALT_M, unit="m", lo=0.2, hi=500.0,
-                               doc="default reference: hover this high above the take-off point")
-    max_rate_rad_s: float = param(35.0, unit="rad/s", lo=1.0, hi=1000.0, doc="body rates above this are rejected")
-    max_pos_m: float = param(10000.0, unit="m", lo=1.0, hi=1e7, doc="positions beyond this are rejected")
-    max_vel_m_s: float = param(100.0, unit="m/s", lo=1.0, hi=1e4, doc="velocities beyond this are rejected")
-
-
-def runtime_config_from_toml(path: str | Path | None, **overrides) -> RuntimeConfig:
-    """``[runtime]`` table of a TOML file (other tables ignored), then keyword overrides."""
-    data = {}
-    if path is not None:
-        data = dict(load_toml(path).get("runtime", {}))
-    data.update({k: v for k, v in overrides.items() if v is not None})
-    return build(RuntimeConfig, data, file=path)
-
-
-# --------------------------------------------------------------------------- small state
-@dataclass
-class _Pending:
-    name: str
-    msg: object
-    tries: int
-    sent_wall: float
-    on_ok: object = None
-
-
+# --------------------------------------------------------------------------- results
 @dataclass
 class RunResult:
     """How a run ended."""
@@ -203,6 +165,9 @@ class RunResult:
     flight_wall_s: float = 0.0  # wall time over the same samples
     t0_s: float | None = None   # autopilot time of reference time zero (None if it never flew)
     estimates: dict | None = None  # the controller's adaptive estimates at the end (Estimates.as_dict)
+    hold_reason: str | None = None
+    output: str = "actuators-mavlink"
+    layers: list = field(default_factory=list)
 
     @property
     def realtime_factor(self) -> float | None:
@@ -214,7 +179,7 @@ class RunResult:
 
     @property
     def exit_status(self) -> int:
-        return 3 if self.safety_hold else 0  # the CLI exit status (2 is "bad input")
+        return 3 if self.safety_hold else 0  # the CLI exit status (1 failure, 2 bad input)
 
     def latency_percentiles_ms(self) -> dict:
         if not self.latency_s:
@@ -224,48 +189,11 @@ class RunResult:
                 "p99": float(np.percentile(a, 99)), "max": float(a.max())}
 
 
-class CompanionLog:
-    """Controller log: CSV with the in-process simulator's columns (so ``plot`` reads it) plus
-    companion columns; one row per outer-loop step, on message time, flushed twice a second.
-
-    ``pos_*``/``vel_*``/attitude are the autopilot's estimates (the companion has no truth);
-    ``thrust_act_*``, ``lambda_true_*`` and ``wind_*`` are NaN.
-    """
-
-    EXTRA = ("cmd_1", "cmd_2", "cmd_3", "cmd_4", "armed", "offboard", "flying", "safety_hold",
-             "rejected", "q_w", "q_x", "q_y", "q_z", "omega_x", "omega_y", "omega_z")
-
-    def __init__(self, path: str | Path, meta: dict):
-        from ..sim.log import COLUMN_NAMES
-
-        self.columns = tuple(COLUMN_NAMES) + self.EXTRA
-        self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._fh = self.path.open("w")
-        for k, v in meta.items():
-            self._fh.write(f"# {k}: {v}\n")
-        self._fh.write(",".join(self.columns) + "\n")
-        self._fh.flush()
-        self._last_flush = time.monotonic()
-        self.rows = 0
-
-    def write(self, values: dict) -> None:
-        if self._fh is None:
-            return
-        get = values.get
-        nan = math.nan
-        self._fh.write(",".join(["%.7g" % get(c, nan) for c in self.columns]) + "\n")  # bools: 1 / 0
-        self.rows += 1
-        now = time.monotonic()
-        if now - self._last_flush > 0.5:
-            self._fh.flush()
-            self._last_flush = now
-
-    def close(self) -> None:
-        if self._fh is not None:
-            self._fh.flush()
-            self._fh.close()
-            self._fh = None
+def layers_for(output: str) -> list[str]:
+    """Which control layers run on the companion for an ``--output`` mode (the rest: the autopilot's)."""
+    if output == "rates-mavlink":
+        return ["position (P-MRAC)", "attitude"]
+    return ["position (P-MRAC)", "attitude", "rates (P-MRAC)", "allocation (adaptive)"]
 
 
 def _euler(q) -> tuple[float, float, float]:
@@ -273,8 +201,49 @@ def _euler(q) -> tuple[float, float, float]:
     return quat_to_euler(float(q[0]), float(q[1]), float(q[2]), float(q[3]))
 
 
-def _finite(*vals) -> bool:
-    return all(math.isfinite(v) for v in vals)
+class _Warnings:
+    """Rate-limited warnings: at most ``burst`` of a kind every :data:`WARN_EVERY_S` of wall time; the
+    rest are counted (``warnings_suppressed``) and the next one says how many were left out."""
+
+    def __init__(self, say, counters):
+        self.say = say
+        self.counters = counters
+        self._times: dict[str, deque] = {}
+        self._suppressed: Counter = Counter()
+
+    def __call__(self, kind: str, text: str, wall: float, prefix: str = "warning: ", burst: int = 1) -> None:
+        times = self._times.get(kind)
+        if times is None:
+            times = self._times[kind] = deque()
+        while times and wall - times[0] >= WARN_EVERY_S:
+            times.popleft()
+        if len(times) >= burst:
+            self._suppressed[kind] += 1
+            self.counters["warnings_suppressed"] += 1
+            return
+        times.append(wall)
+        n = self._suppressed.pop(kind, 0)
+        self.say(f"{prefix}{text}" + (f" ({n} more like it suppressed)" if n else ""))
+
+
+class _ClockEvidence:
+    """Samples more than :data:`CLOCK_JUMP_S` behind the last accepted one, in a row."""
+
+    __slots__ = ("times",)
+
+    def __init__(self):
+        self.times: list[float] = []
+
+    def add(self, t: float) -> int:
+        """Count ``t`` as evidence; the chain restarts if it is not newer than the previous one."""
+        if self.times and t <= self.times[-1]:
+            self.times = []
+        self.times.append(t)
+        return len(self.times)
+
+    def clear(self) -> None:
+        if self.times:
+            self.times = []
 
 
 # --------------------------------------------------------------------------- the core
@@ -285,8 +254,8 @@ class CompanionCore:
     ----------
     controller : a :class:`pmrac_mav.controller.Controller` (or anything with its API)
     config : RuntimeConfig
-    reference : ``(reference_cfg, hover default)`` source: a scenario reference config
-        (``HoverReference`` etc.) or None for a hover ``hover_alt_m`` above the take-off point.
+    reference : a scenario reference config (``HoverReference`` etc.) or None for a hover
+        ``hover_alt_m`` above the take-off point.
     log : CompanionLog or None
     say : callable(str) for human-readable events (stderr by default)
     """
@@ -300,35 +269,44 @@ class CompanionCore:
         self.say = say or (lambda text: print(text, file=sys.stderr, flush=True))
         self.outbox: list = []
         self.counters: Counter = Counter()
-        self.phase = "connecting"
+        self.phase = Phase.CONNECTING
+        self.transitions: deque = deque(maxlen=100)   # (wall, from, to, why)
         self.error: CompanionError | None = None
         self.done_reason: str | None = None
+        self.hold_reason: str | None = None
+        self._warn = _Warnings(self.say, self.counters)
+        self.commands = CommandSender(self.outbox_append, timeout_s=self.cfg.command_timeout_s,
+                                      retries=self.cfg.command_retries, counters=self.counters)
+        self.rates_output = self.cfg.output == "rates-mavlink"
         # autopilot
         self.target_system = self.cfg.target_system or None
         self.ap_armed = False
-        self.ap_mode = 0
+        self.ap_offboard = False
+        self.ap_mode = "UNKNOWN"
         self.ap_landed = True
-        self._heartbeat_seen = False
-        # commands
-        self._pending: dict[int, _Pending] = {}
-        self._config_left: set[int] = set()
+        self._wall_status: float | None = None
+        # commands / handshake
+        self._streams_left: deque = deque()
         self._retry_mode_at: float | None = None
+        self._mode_tries = 0
         # telemetry
         self._t_att: float | None = None          # last accepted attitude sample time (s)
         self._t_pos: float | None = None
         self._t_first: float | None = None
+        self._t_answered: float | None = None      # last attitude sample answered (s)
+        self._wall_answered: float | None = None
         self._wall_att: float | None = None
         self._wall_pos: float | None = None
+        self._att_jumps = _ClockEvidence()
+        self._pos_jumps = _ClockEvidence()
         self._q = np.array([1.0, 0.0, 0.0, 0.0])
         self._w = np.zeros(3)
         self._pos = np.zeros(3)
         self._vel = np.zeros(3)
         self._stream_since: float | None = None
         # flight
-        self.flying = False
-        self.flew = False
-        self.safety_hold = False
-        self._paused = False
+        self._frozen_by: set[str] = set()
+        self._gap_until: float | None = None
         self._outer_done = False
         self._pos_pending = False   # a position sample waits for the next attitude sample (outer loop)
         self._t0: float | None = None
@@ -339,19 +317,60 @@ class CompanionCore:
         self._cmd = np.zeros(4)
         self._cmd_sent = np.zeros(4)
         self._next_estimates_t = 0.0
-        self._estimates_out: deque = deque()   # NAMED_VALUE_FLOATs of the latest snapshot still to send
         self._start_wall: float | None = None
         self._last_tick_wall: float | None = None
         self._wall = 0.0  # latest wall time seen by handle() / tick()
         self._wall_first: float | None = None
         self._wall_t0: float | None = None
-        self._mode_tries = 0
-        self._config_queue: deque = deque()
         self.ctrl.set_armed(False)
 
+    # ------------------------------------------------------------------ state
+    def _to(self, phase: Phase, why: str = "") -> None:
+        """The one place the phase changes (logged in ``transitions``; ``why`` also said)."""
+        old = self.phase
+        if phase is old:
+            return
+        if phase not in _ALLOWED[old]:
+            raise TransitionError(f"companion phase {old.value} -> {phase.value} is not allowed")
+        self.phase = phase
+        self.transitions.append((self._wall, old.value, phase.value, why))
+        if why:
+            self.say(why)
+
+    @property
+    def flying(self) -> bool:
+        """In flight under our control or paused in it (not after a hold or the exit)."""
+        return self.phase in _IN_FLIGHT
+
+    @property
+    def flew(self) -> bool:
+        return self._t_fly is not None
+
+    @property
+    def paused(self) -> bool:
+        return self.phase is Phase.PAUSED
+
+    @property
+    def safety_hold(self) -> bool:
+        return self.hold_reason is not None
+
+    @property
+    def latest_time_s(self) -> float | None:
+        return self._t_att
+
+    def _set_frozen(self, reason: str, on: bool) -> None:
+        before = bool(self._frozen_by)
+        if on:
+            self._frozen_by.add(reason)
+        else:
+            self._frozen_by.discard(reason)
+        after = bool(self._frozen_by)
+        if after != before:
+            self.ctrl.freeze_adaptation(after)
+
     # ------------------------------------------------------------------ small helpers
-    def _send(self, msg) -> None:
-        self.outbox.append(msg)
+    def outbox_append(self, item) -> None:
+        self.outbox.append(item)
 
     def _fail(self, err: CompanionError) -> None:
         """Record the first error; the caller (the CLI) reports it once, on one line."""
@@ -361,81 +380,66 @@ class CompanionCore:
     def _wall_limit(self, seconds: float) -> float:
         return seconds * 30.0 if self.cfg.lockstep else seconds
 
-    @property
-    def latest_time_s(self) -> float | None:
-        return self._t_att
-
     # ------------------------------------------------------------------ commands
-    def command(self, name: str, cmd: int, *params: float, wall: float, on_ok=None) -> None:
-        """Send a COMMAND_LONG to the autopilot; retried until acked (see ``tick``)."""
-        p = [float(x) for x in params] + [0.0] * (7 - len(params))
-        msg = M.MAVLink_command_long_message(self.target_system or 1, AUTOPILOT_COMPONENT_ID, cmd, 0, *p)
-        self._pending[cmd] = _Pending(name, msg, 1, wall, on_ok)
-        self._send(msg)
+    def command(self, command: Command, wall: float, on_ok=None) -> None:
+        """Send a vehicle command; retried until acknowledged (see ``tick``)."""
+        self.commands.send(command, wall, on_ok)
 
-    def _on_command_ack(self, msg, wall: float) -> None:
-        if msg.target_system not in (0, self.cfg.system_id) or msg.target_component not in (0, self.cfg.component_id):
-            self.counters["ack_not_for_us"] += 1
+    def _on_ack(self, ack: CommandAck, wall: float) -> None:
+        answer = self.commands.on_ack(ack, wall)
+        if answer is None:
             return
-        pend = self._pending.get(msg.command)
-        if pend is None:
-            return
-        if msg.result == M.MAV_RESULT_IN_PROGRESS:
-            pend.sent_wall = wall
-            return
-        del self._pending[msg.command]
-        if msg.result == M.MAV_RESULT_ACCEPTED:
+        pend, result = answer
+        if result is AckResult.ACCEPTED:
             if pend.on_ok is not None:
                 pend.on_ok()
-        else:
-            self._on_command_refused(pend, msg)
-
-    def _on_command_refused(self, pend: _Pending, msg) -> None:
-        cmd = msg.command
-        if cmd == M.MAV_CMD_SET_MESSAGE_INTERVAL:
-            self.say(f"warning: autopilot refused {pend.name}: {_RESULT_NAMES.get(msg.result, msg.result)}")
-            self._config_done(int(pend.msg.param1))
-        elif self.phase in ("exiting", "safety_hold") or self.done_reason is not None:
-            self.say(f"warning: autopilot refused {pend.name}")
-        elif (cmd == M.MAV_CMD_DO_SET_MODE and msg.result == M.MAV_RESULT_DENIED
+            return
+        cmd = pend.command
+        if cmd.kind is CommandKind.STREAM_RATE:
+            self._warn("stream", f"autopilot refused {cmd.name}: {result.value}", wall)
+            self._next_stream(wall)
+        elif self.phase in (Phase.EXITING, Phase.SAFETY_HOLD, Phase.DONE) or self.done_reason is not None:
+            self.say(f"warning: autopilot refused {cmd.name}: {result.value}")
+        elif (cmd.kind is CommandKind.OFFBOARD and result in (AckResult.DENIED, AckResult.TEMPORARILY_REJECTED)
               and pend.tries < self.cfg.command_retries):
             # PX4 refuses OFFBOARD until it has seen the stream long enough: stream on, ask again
             self.counters["offboard_denied"] += 1
             self._retry_mode_at = (self._t_att or 0.0) + 0.5
             self._mode_tries = pend.tries
         else:
-            self._fail(CommandFailed(pend.name, cmd, msg.result))
-
-    def _retry_commands(self, wall: float) -> None:
-        for cmd, pend in list(self._pending.items()):
-            if wall - pend.sent_wall < self.cfg.command_timeout_s:
-                continue
-            if pend.tries >= self.cfg.command_retries:
-                del self._pending[cmd]
-                if self.phase in ("exiting", "safety_hold"):
-                    self.say(f"warning: no acknowledgement for {pend.name}")
-                else:
-                    self._fail(CommandTimeout(pend.name, cmd, pend.tries, self.cfg.command_timeout_s))
-                continue
-            pend.tries += 1
-            pend.sent_wall = wall
-            pend.msg.confirmation = min(pend.tries - 1, 255)
-            self.counters["command_retries"] += 1
-            self._send(pend.msg)
+            self._fail(CommandFailed(cmd, result))
 
     # ------------------------------------------------------------------ periodic
     def tick(self, wall: float) -> None:
-        """Wall-clock duties: connection timeout, command retries, 'no telemetry' check."""
+        """Wall-clock duties: connection and heartbeat timeouts, command retries, 'no telemetry' check,
+        ending the run after a safety hold."""
         self._wall = wall
         if self._start_wall is None:
             self._start_wall = wall
         loop_was_late = self._last_tick_wall is not None and wall - self._last_tick_wall > 5 * TICK_S
         self._last_tick_wall = wall
-        if self.phase == "connecting" and wall - self._start_wall > self.cfg.connect_timeout_s:
-            self._fail(ConnectionTimeout(f"no heartbeat from an autopilot within {self.cfg.connect_timeout_s:g} s"))
+        if self.phase is Phase.CONNECTING:
+            if wall - self._start_wall > self.cfg.connect_timeout_s:
+                self._fail(ConnectionTimeout(f"no heartbeat from an autopilot within "
+                                             f"{self.cfg.connect_timeout_s:g} s"))
             return
-        self._retry_commands(wall)
-        if self.flying and not self.safety_hold and not loop_was_late:
+        if (self._wall_status is not None and not loop_was_late and self.phase is not Phase.DONE
+                and wall - self._wall_status > self.cfg.heartbeat_timeout_s):
+            self._fail(LinkLost(f"autopilot heartbeat lost for {wall - self._wall_status:.1f} s "
+                                f"(limit {self.cfg.heartbeat_timeout_s:g} s)"))
+            return
+        for pend in self.commands.poll(wall):
+            if self.phase in (Phase.EXITING, Phase.SAFETY_HOLD, Phase.DONE):
+                self.say(f"warning: no acknowledgement for {pend.command.name}")
+            elif pend.command.kind is CommandKind.STREAM_RATE:
+                self._warn("stream", f"no acknowledgement for {pend.command.name}", wall)
+                self._next_stream(wall)
+            else:
+                self._fail(CommandTimeout(pend.command, pend.tries, self.cfg.command_timeout_s))
+        if self.phase is Phase.SAFETY_HOLD and not self.commands.busy("mode"):
+            self.finish(f"safety hold ({self.hold_reason})", wall)  # HOLD answered: the run is over
+            return
+        if self.flying and not loop_was_late:
             # a stalled event loop is not stale telemetry: only judge after a punctual tick
             att_lim = self._wall_limit(self.cfg.attitude_timeout_s)
             pos_lim = self._wall_limit(self.cfg.position_timeout_s)
@@ -444,89 +448,65 @@ class CompanionCore:
             elif self._wall_pos is not None and wall - self._wall_pos > pos_lim:
                 self._enter_safety_hold(f"no position sample for {wall - self._wall_pos:.2f} s", wall)
 
-    def heartbeat(self):
-        return M.MAVLink_heartbeat_message(M.MAV_TYPE_ONBOARD_CONTROLLER, M.MAV_AUTOPILOT_INVALID, 0, 0,
-                                           M.MAV_STATE_ACTIVE, 3)
-
     # ------------------------------------------------------------------ receive
-    def handle(self, msg, wall: float) -> None:
-        """Process one received message (in arrival order)."""
+    def handle(self, sample, wall: float) -> None:
+        """Process one sample from the autopilot (in arrival order)."""
         self._wall = wall
-        kind = msg.get_type()
-        src = (msg.get_srcSystem(), msg.get_srcComponent())
-        if kind == "HEARTBEAT":
-            self._on_heartbeat(msg, src, wall)
-            return
-        if self.target_system is None:
-            self.counters["before_heartbeat"] += 1
-            return
-        if src != (self.target_system, AUTOPILOT_COMPONENT_ID):
-            self.counters["ignored_foreign"] += 1
-            return
-        if kind == "ATTITUDE_QUATERNION":
-            self._on_attitude(msg, wall)
-        elif kind == "LOCAL_POSITION_NED":
-            self._on_position(msg, wall)
-        elif kind == "COMMAND_ACK":
-            self._on_command_ack(msg, wall)
-        elif kind == "EXTENDED_SYS_STATE":
-            self.ap_landed = msg.landed_state in (M.MAV_LANDED_STATE_ON_GROUND, M.MAV_LANDED_STATE_UNDEFINED)
-        elif kind == "STATUSTEXT":
+        kind = type(sample)
+        if kind is AttitudeSample:
+            self._on_attitude(sample, wall)
+        elif kind is PositionSample:
+            self._on_position(sample, wall)
+        elif kind is VehicleStatus:
+            self._on_status(sample, wall)
+        elif kind is CommandAck:
+            self._on_ack(sample, wall)
+        elif kind is LandedState:
+            self.ap_landed = bool(sample.landed)
+        elif kind is StatusText:
             self.counters["statustext"] += 1
-            self.say(f"autopilot: {msg.text}")
+            self._warn("statustext", f"autopilot: {sample.text}", wall, prefix="", burst=5)
+        elif kind is ActuatorStatus:
+            self.counters["actuator_status"] += 1
 
-    def _on_heartbeat(self, msg, src, wall: float) -> None:
-        if msg.autopilot == M.MAV_AUTOPILOT_INVALID or src[1] != AUTOPILOT_COMPONENT_ID:
-            return  # ground stations, other companions, cameras ...
+    def _on_status(self, st: VehicleStatus, wall: float) -> None:
+        first = self._wall_status is None
+        self._wall_status = wall
         if self.target_system is None:
-            self.target_system = src[0]
-        if src[0] != self.target_system:
-            self.counters["ignored_foreign"] += 1
-            return
-        armed, mode = is_armed(msg), int(msg.custom_mode)
-        if self._heartbeat_seen:
-            if self.flying and mode != PX4_MODE_OFFBOARD and self.ap_mode == PX4_MODE_OFFBOARD:
+            self.target_system = st.system_id
+        if not first:
+            if self.flying and not st.offboard and self.ap_offboard:
                 self.counters["offboard_left"] += 1
-                self.say(f"warning: autopilot left OFFBOARD (now {px4_mode_name(mode)})")
-            if self.flying and self.ap_armed and not armed:
+                self.say(f"warning: autopilot left OFFBOARD (now {st.mode})")
+            if self.flying and self.ap_armed and not st.armed:
                 self.say("warning: autopilot disarmed")
-        self.ap_armed, self.ap_mode = armed, mode
-        if not self._heartbeat_seen:
-            self._heartbeat_seen = True
-            self.say(f"autopilot system {src[0]} found (mode {px4_mode_name(mode)}, "
-                     f"{'armed' if armed else 'disarmed'})")
-            self._configure(wall)
+        self.ap_armed, self.ap_offboard, self.ap_mode = bool(st.armed), bool(st.offboard), st.mode
+        if first:
+            self.say(f"autopilot system {st.system_id} found (mode {st.mode}, "
+                     f"{'armed' if st.armed else 'disarmed'})")
+            if self.phase is Phase.CONNECTING:
+                self._configure(wall)
         self._update_flight_state()
 
     def _configure(self, wall: float) -> None:
-        self.phase = "configuring"
-        rates = {M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: self.cfg.inner_hz,
-                 M.MAVLINK_MSG_ID_LOCAL_POSITION_NED: self.cfg.outer_hz,
-                 M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: DEFAULT_STATE_HZ}
-        self._config_left = set(rates)
-        # one SET_MESSAGE_INTERVAL at a time (the pending table is keyed by command id)
-        self._config_queue = deque(rates.items())
-        self._next_config(wall)
+        self._to(Phase.CONFIGURING)
+        # one stream request at a time (an autopilot acknowledges by command id)
+        self._streams_left = deque([("attitude", self.cfg.inner_hz), ("position", self.cfg.outer_hz),
+                                    ("landed", DEFAULT_STATE_HZ)])
+        self._next_stream(wall)
 
-    def _next_config(self, wall: float) -> None:
-        if not self._config_queue:
-            return
-        msg_id, hz = self._config_queue.popleft()
-        self.command(f"SET_MESSAGE_INTERVAL({msg_id})", M.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / hz,
-                     wall=wall, on_ok=lambda: self._config_done(msg_id))
-
-    def _config_done(self, msg_id: int) -> None:
-        self._config_left.discard(msg_id)
-        if self._config_left:
-            self._next_config(self._wall)
-        elif self.phase == "configuring":
-            self.phase = "streaming"
-            self.say("streams configured; streaming setpoints")
+    def _next_stream(self, wall: float) -> None:
+        if self._streams_left:
+            stream, hz = self._streams_left.popleft()
+            self.command(Command(CommandKind.STREAM_RATE, stream=stream, hz=hz), wall,
+                         on_ok=lambda: self._next_stream(self._wall))
+        elif self.phase is Phase.CONFIGURING:
+            self._to(Phase.STREAMING, "streams configured; streaming setpoints")
 
     # ------------------------------------------------------------------ telemetry
-    def _valid_attitude(self, msg) -> bool:
-        q1, q2, q3, q4 = msg.q1, msg.q2, msg.q3, msg.q4
-        w1, w2, w3 = msg.rollspeed, msg.pitchspeed, msg.yawspeed
+    def _valid_attitude(self, s: AttitudeSample) -> bool:
+        q1, q2, q3, q4 = s.q
+        w1, w2, w3 = s.omega
         if not math.isfinite(q1 + q2 + q3 + q4 + w1 + w2 + w3):  # NaN/inf propagate through the sum
             self.counters["rejected_nonfinite"] += 1
             return False
@@ -537,44 +517,54 @@ class CompanionCore:
             return False
         return True
 
-    def _valid_position(self, msg) -> bool:
-        p = (msg.x, msg.y, msg.z)
-        v = (msg.vx, msg.vy, msg.vz)
-        if not _finite(*p, *v):
+    def _valid_position(self, s: PositionSample) -> bool:
+        vals = (*s.pos, *s.vel)
+        if not math.isfinite(sum(vals)):
             self.counters["rejected_nonfinite"] += 1
             return False
-        if any(abs(c) > self.cfg.max_pos_m for c in p) or any(abs(c) > self.cfg.max_vel_m_s for c in v):
+        lim_p, lim_v = self.cfg.max_pos_m, self.cfg.max_vel_m_s
+        if any(abs(c) > lim_p for c in s.pos) or any(abs(c) > lim_v for c in s.vel):
             self.counters["rejected_range"] += 1
             return False
         return True
 
-    def _time_jumped_back(self, t: float, last: float | None, wall: float) -> bool:
-        """A clock more than 1 s behind the last sample: the autopilot rebooted. Start over on its
-        new clock (and, in flight, hold: the vehicle state is no longer trusted)."""
-        if last is None or t > last - 1.0:
-            return False
+    def _clock_check(self, t: float, last: float | None, evidence: _ClockEvidence, what: str,
+                     wall: float) -> str:
+        """'new' (in sequence), 'old' (duplicate/reordered: drop), 'outlier' (drop) or 'reset'."""
+        if last is None or t > last:
+            evidence.clear()
+            return "new"
+        if t > last - CLOCK_JUMP_S:
+            self.counters[f"{what}_old"] += 1
+            return "old"
+        n = evidence.add(t)
+        if n < self.cfg.clock_reset_samples:
+            self.counters["time_outliers"] += 1
+            self._warn("time_outlier", f"dropped {what} sample {last - t:.1f} s behind the autopilot clock", wall)
+            return "outlier"
+        evidence.clear()
         self.counters["time_resets"] += 1
-        self.say(f"warning: autopilot time jumped back {last - t:.1f} s (reboot?)")
+        self.say(f"warning: autopilot time jumped back {last - t:.1f} s for {n} samples in a row (reboot?)")
         self._t_att = self._t_pos = None
+        self._att_jumps.clear()
+        self._pos_jumps.clear()
         if self.flying:
             self._enter_safety_hold("autopilot clock reset", wall)
-        return True
+        return "reset"
 
-    def _on_position(self, msg, wall: float) -> None:
-        t = msg.time_boot_ms * 1e-3
-        self._time_jumped_back(t, self._t_pos, wall)
-        if self._t_pos is not None and t <= self._t_pos:
-            self.counters["pos_old"] += 1
-            return
-        if not self._valid_position(msg):
+    def _on_position(self, s: PositionSample, wall: float) -> None:
+        t = s.t_us / 1e6
+        if not self._valid_position(s):
+            return  # a rejected sample moves neither the clock nor the staleness timers
+        if self._clock_check(t, self._t_pos, self._pos_jumps, "pos", wall) in ("old", "outlier"):
             return
         self._t_pos = t
         self._wall_pos = wall
-        self._pos[:] = (msg.x, msg.y, msg.z)
-        self._vel[:] = (msg.vx, msg.vy, msg.vz)
-        if not self.flying or self.safety_hold:
+        self._pos[:] = s.pos
+        self._vel[:] = s.vel
+        if not self.flying:
             return
-        if self._t0_pending and not self._paused:
+        if self._t0_pending and self.phase is Phase.FLYING:
             self._retarget_from_here(t)  # reference time zero = this sample (= the SITL's scenario t = 0)
             self._t0_pending = False
             self._wall_t0 = wall
@@ -584,7 +574,7 @@ class CompanionCore:
 
     def _outer(self, t: float) -> None:
         """The position loop on the latest position sample (time ``t``) and the latest attitude."""
-        p, v, a, yaw = self._traj.at(t - self._t0) if not self._paused else self._ref
+        p, v, a, yaw = self._traj.at(t - self._t0) if self.phase is Phase.FLYING else self._ref
         self._ref = (p, v, a, yaw)
         self.ctrl.set_reference(p, v, a, yaw)
         if not self.ctrl.update_outer(t, self._pos, self._vel, self._q):
@@ -592,14 +582,16 @@ class CompanionCore:
         self._outer_done = True
         self._log_row(t)
 
-    def _on_attitude(self, msg, wall: float) -> None:
-        t = msg.time_boot_ms * 1e-3
-        t_us = int(msg.time_boot_ms) * 1000
-        self._time_jumped_back(t, self._t_att, wall)
-        if self._t_att is not None and t <= self._t_att:
-            self.counters["att_old"] += 1  # duplicate or reordered: never answer twice
+    def _on_attitude(self, s: AttitudeSample, wall: float) -> None:
+        t = s.t_us / 1e6
+        if self.phase in _NO_SAMPLES:
             return
-        if self.phase in ("connecting", "configuring", "done"):
+        if not self._valid_attitude(s):
+            # keep the stream (and a lockstep peer) going with the previous command: once per sample time
+            if self._t_answered is None or t > self._t_answered:
+                self._answer(s.t_us, self._cmd_sent, t, wall)
+            return
+        if self._clock_check(t, self._t_att, self._att_jumps, "att", wall) in ("old", "outlier"):
             return
         self._t_att = t
         self._wall_att = wall
@@ -607,21 +599,17 @@ class CompanionCore:
             self._t_first = t
             self._wall_first = wall
             self._next_estimates_t = t
-        if not self._valid_attitude(msg):
-            self._answer(t_us, self._cmd_sent)  # keep the stream (and a lockstep peer) going
-            return
-        self._q[:] = (msg.q1, msg.q2, msg.q3, msg.q4)
-        self._w[:] = (msg.rollspeed, msg.pitchspeed, msg.yawspeed)
+        self._q[:] = s.q
+        self._w[:] = s.omega
         self._handshake(t, wall)
-        if self.error is not None or self.done_reason is not None:
-            return
-        if self.safety_hold:
+        if self.error is not None or self.done_reason is not None or self.phase in _NO_SETPOINTS:
             return  # no more motor commands
         if self.flying:
             t_pos = self._t_pos if self._t_pos is not None else self._t_fly
             if t - t_pos > self.cfg.position_timeout_s:
                 self._enter_safety_hold(f"position {t - t_pos:.3f} s older than attitude", wall)
                 return
+            self._check_gap(t, wall)
             # one control tick in the in-process simulator's order: landed flag, outer loop on a
             # new position sample (same instant when the streams are commensurate), inner loop
             self.ctrl.set_landed(self.ap_landed)
@@ -633,27 +621,40 @@ class CompanionCore:
             self._cmd[:] = cmd
         else:
             self._cmd[:] = 0.0  # idle: streaming before/without flight
-        self._answer(t_us, self._cmd)
-        if self._estimates_out:  # one estimate per answered sample: no burst in the control path
-            self._send(self._estimates_out.popleft())
+        self._answer(s.t_us, self._cmd, t, wall)
         if self.cfg.estimates_hz > 0.0 and self.flying and t >= self._next_estimates_t:
             self._next_estimates_t = t + 1.0 / self.cfg.estimates_hz
-            self._publish_estimates(msg.time_boot_ms)
+            self._publish_estimates(s.t_us)
         if self.cfg.duration_s > 0.0 and t - self._t_first >= self.cfg.duration_s:
             self.finish("duration reached", wall)
         elif (self.cfg.flight_duration_s > 0.0 and self.flying and not self._t0_pending
               and t - self._t0 >= self.cfg.flight_duration_s - 1e-9):
             self.finish("flight duration reached", wall)
 
-    def _answer(self, t_us: int, cmd) -> None:
-        if self.cfg.actuator_range == "symmetric":
-            c = np.asarray(cmd, dtype=float)
-            controls = np.where(np.isfinite(c), 2.0 * c - 1.0, c)[:4].tolist() + [0.0] * 4
-        else:
-            controls = cmd[:4].tolist() + [0.0] * 4
-        self._send(M.MAVLink_set_actuator_control_target_message(
-            t_us, self.cfg.actuator_group, self.target_system, AUTOPILOT_COMPONENT_ID, controls))
+    def _check_gap(self, t: float, wall: float) -> None:
+        """Freeze adaptation after a setpoint gap (the autopilot flew without our commands)."""
+        if self._t_answered is not None:
+            gap_msg = t - self._t_answered
+            gap_wall = wall - self._wall_answered
+            if gap_msg > self.cfg.setpoint_gap_s or gap_wall > self._wall_limit(self.cfg.setpoint_gap_s):
+                self.counters["setpoint_gaps"] += 1
+                self._warn("gap", f"{max(gap_msg, gap_wall) * 1e3:.0f} ms without setpoints: the autopilot "
+                                  f"flew on its own, adaptation frozen for {self.cfg.gap_recovery_s:g} s", wall)
+                self._gap_until = t + self.cfg.gap_recovery_s
+                self._set_frozen("gap", True)
+                return
+        if self._gap_until is not None and t >= self._gap_until:
+            self._gap_until = None
+            self._set_frozen("gap", False)
+
+    def _answer(self, t_us: int, cmd, t: float, wall: float) -> None:
+        if self.phase in _NO_SETPOINTS:
+            self.counters["setpoints_withheld"] += 1
+            return
+        self.outbox.append(MotorCommand(t_us, tuple(cmd[:4].tolist())))
         self._cmd_sent[:] = cmd
+        self._t_answered = t
+        self._wall_answered = wall
         self.counters["setpoints"] += 1
 
     # ------------------------------------------------------------------ handshake and flight
@@ -661,73 +662,74 @@ class CompanionCore:
         if self._stream_since is None:
             self._stream_since = t
         streamed = t - self._stream_since >= self.cfg.stream_before_offboard_s
-        if self.phase == "streaming" and self.cfg.offboard and streamed:
-            if self.ap_mode == PX4_MODE_OFFBOARD:
+        if self.phase is Phase.STREAMING and self.cfg.offboard and streamed:
+            if self.ap_offboard:
                 self._offboard_ok(wall)
             else:
-                self.phase = "offboard_wait"
+                self._to(Phase.OFFBOARD_WAIT)
                 self._mode_tries = 0
                 self._request_offboard(wall)
-        elif self.phase == "offboard_wait" and self._retry_mode_at is not None and t >= self._retry_mode_at:
+        elif (self.phase is Phase.OFFBOARD_WAIT and self._retry_mode_at is not None
+              and t >= self._retry_mode_at):
             self._retry_mode_at = None
             self._request_offboard(wall, tries=self._mode_tries + 1)
 
     def _request_offboard(self, wall: float, tries: int = 1) -> None:
-        self.command("DO_SET_MODE(OFFBOARD)", M.MAV_CMD_DO_SET_MODE, DO_SET_MODE_BASE, PX4_MAIN_OFFBOARD, 0,
-                     wall=wall, on_ok=lambda: self._offboard_ok(self._wall))
-        self._pending[M.MAV_CMD_DO_SET_MODE].tries = tries
+        self.command(Command(CommandKind.OFFBOARD, attempt=tries), wall, on_ok=lambda: self._offboard_ok(self._wall))
 
     def _offboard_ok(self, wall: float) -> None:
-        self.ap_mode = PX4_MODE_OFFBOARD
+        if self.phase not in (Phase.STREAMING, Phase.OFFBOARD_WAIT):
+            return
+        self.ap_offboard = True
         self.say("autopilot in OFFBOARD")
         if self.cfg.arm and not self.ap_armed:
-            self.phase = "arm_wait"
-            self.command("ARM", M.MAV_CMD_COMPONENT_ARM_DISARM, 1.0, wall=wall, on_ok=self._armed_ok)
+            self._to(Phase.ARM_WAIT)
+            self.command(Command(CommandKind.ARM), wall, on_ok=self._armed_ok)
         else:
-            self.phase = "ready"
+            self._to(Phase.READY)
             self._update_flight_state()
 
     def _armed_ok(self) -> None:
+        if self.phase is not Phase.ARM_WAIT:
+            return
         self.ap_armed = True
-        self.phase = "ready"
-        self.say("armed")
+        self._to(Phase.READY, "armed")
         self._update_flight_state()
 
     def _update_flight_state(self) -> None:
         """Fly while armed in OFFBOARD; pause (hold here, adaptation frozen) otherwise."""
-        if self.phase in ("connecting", "configuring", "exiting", "done") or self.safety_hold:
+        ph = self.phase
+        if ph in (Phase.CONNECTING, Phase.CONFIGURING, Phase.SAFETY_HOLD, Phase.EXITING, Phase.DONE):
             return
-        if (self.phase == "streaming" and self.cfg.arm and not self.ap_armed
-                and self.ap_mode == PX4_MODE_OFFBOARD and M.MAV_CMD_COMPONENT_ARM_DISARM not in self._pending):
-            self.phase = "arm_wait"  # an operator chose OFFBOARD; we were asked to arm
-            self.command("ARM", M.MAV_CMD_COMPONENT_ARM_DISARM, 1.0, wall=self._wall, on_ok=self._armed_ok)
+        if (ph is Phase.STREAMING and self.cfg.arm and not self.ap_armed and self.ap_offboard
+                and not self.commands.busy("arm")):
+            self._to(Phase.ARM_WAIT)  # an operator chose OFFBOARD; we were asked to arm
+            self.command(Command(CommandKind.ARM), self._wall, on_ok=self._armed_ok)
             return
-        engaged = self.ap_armed and self.ap_mode == PX4_MODE_OFFBOARD
-        if engaged and not self.flying:
+        engaged = self.ap_armed and self.ap_offboard
+        if engaged and ph not in _IN_FLIGHT:
             self._start_flight()
-        elif engaged and self._paused:
-            self._paused = False
-            self.ctrl.freeze_adaptation(False)
+        elif engaged and ph is Phase.PAUSED:
+            self._set_frozen("paused", False)
             self._retarget_from_here()
             self._t0_pending = False
-            self.say("OFFBOARD re-engaged: resuming the reference")
-        elif not engaged and self.flying and not self._paused:
-            self._paused = True
-            self.ctrl.freeze_adaptation(True)
+            self._to(Phase.FLYING, "OFFBOARD re-engaged: resuming the reference")
+        elif not engaged and ph is Phase.FLYING:
+            self._set_frozen("paused", True)
             self._ref = (self._pos.copy(), np.zeros(3), np.zeros(3), _euler(self._q)[2])
             self.counters["paused"] += 1
-            self.say("not armed in OFFBOARD: holding the current position, adaptation frozen")
+            self._to(Phase.PAUSED, "not armed in OFFBOARD: holding the current position, adaptation frozen")
 
     def _start_flight(self) -> None:
-        self.flying = self.flew = True
-        self.phase = "flying"
+        self._to(Phase.FLYING)
         self.ctrl.reset()
         self.ctrl.set_armed(True)
         self.ctrl.set_landed(self.ap_landed)
+        self._frozen_by.clear()
         self.ctrl.freeze_adaptation(False)
         self._outer_done = False
         self._pos_pending = False
-        self._t_fly = self._t_att
+        self._t_fly = self._t_att if self._t_att is not None else 0.0
         # reference time zero: the next position sample (the first instant answered armed, which
         # the SITL also takes as scenario t = 0); provisionally the last attitude sample
         self._t0 = self._t_att if self._t_att is not None else 0.0
@@ -751,16 +753,14 @@ class CompanionCore:
             t0 = self._t_att if self._t_att is not None else 0.0
         self._t0 = t0
 
-    def _publish_estimates(self, time_boot_ms: int) -> None:
+    def _publish_estimates(self, t_us: int) -> None:
         est = self.ctrl.estimates()
         values = [(f"lam_hat_{i + 1}", est.lambda_hat[i]) for i in range(4)]
         values += [(f"thd_pos_{a}", est.theta_d_pos_n[i]) for i, a in enumerate("ned")]
         values += [(f"thd_att_{a}", est.theta_d_att_n_m[i]) for i, a in enumerate("xyz")]
         values += [(f"e_pos_{a}", est.e_pos_m_s[i]) for i, a in enumerate("ned")]
         values += [(f"e_att_{a}", est.e_att_rad_s[i]) for i, a in enumerate("xyz")]
-        # one snapshot (all with its time_boot_ms), sent one message per answered attitude sample
-        self._estimates_out = deque(M.MAVLink_named_value_float_message(time_boot_ms, name.encode("ascii"), float(v))
-                                    for name, v in values)
+        self.outbox.append(EstimateValues(t_us, tuple((n, float(v)) for n, v in values)))
         self.counters["estimates"] += 1
 
     def _log_row(self, t: float) -> None:
@@ -773,8 +773,8 @@ class CompanionCore:
                "ref_n": p[0], "ref_e": p[1], "ref_d": p[2],
                "vel_n": self._vel[0], "vel_e": self._vel[1], "vel_d": self._vel[2],
                "roll": roll, "pitch": pitch, "yaw": yaw,
-               "armed": self.ap_armed, "offboard": self.ap_mode == PX4_MODE_OFFBOARD, "flying": self.flying,
-               "safety_hold": self.safety_hold,
+               "armed": self.ap_armed, "offboard": self.ap_offboard, "flying": self.flying,
+               "safety_hold": self.safety_hold, "adaptation_frozen": bool(self._frozen_by),
                "rejected": self.counters["rejected_nonfinite"] + self.counters["rejected_range"]}
         thrust = self.ctrl.thrust_n
         for i in range(4):
@@ -795,146 +795,142 @@ class CompanionCore:
 
     # ------------------------------------------------------------------ safety and exit
     def _enter_safety_hold(self, why: str, wall: float) -> None:
-        if self.safety_hold:
+        if self.safety_hold or self.phase not in _IN_FLIGHT:
             return
-        self.safety_hold = True
-        self.phase = "safety_hold"
+        self.hold_reason = why
         self.counters["safety_holds"] += 1
-        self.ctrl.freeze_adaptation(True)
-        self.say(f"SAFETY: {why}: adaptation frozen, motor setpoints stopped, asking the autopilot to HOLD")
-        self.command("DO_SET_MODE(HOLD)", M.MAV_CMD_DO_SET_MODE, DO_SET_MODE_BASE, PX4_MAIN_AUTO,
-                     PX4_AUTO_LOITER, wall=wall)
+        self._set_frozen("hold", True)
+        self._to(Phase.SAFETY_HOLD, f"SAFETY: {why}: adaptation frozen, motor setpoints stopped, "
+                                    f"asking the autopilot to HOLD")
+        self.command(Command(CommandKind.HOLD), wall)
 
     def finish(self, reason: str, wall: float) -> None:
         """End the run: ask the autopilot to land/hold (if flying), stop streaming."""
         if self.done_reason is not None:
             return
         self.done_reason = reason
-        if self.flying and not self.safety_hold and self.ap_armed and self.cfg.on_exit != "none":
-            sub = PX4_AUTO_LAND if self.cfg.on_exit == "land" else PX4_AUTO_LOITER
-            self.command(f"DO_SET_MODE({self.cfg.on_exit.upper()})", M.MAV_CMD_DO_SET_MODE, DO_SET_MODE_BASE,
-                         PX4_MAIN_AUTO, sub, wall=wall)
-        self.phase = "exiting"
-        self.say(f"stopping: {reason}")
+        if self.flying and self.ap_armed and self.cfg.on_exit != "none":
+            kind = CommandKind.LAND if self.cfg.on_exit == "land" else CommandKind.HOLD
+            self.command(Command(kind), wall)
+        if self.phase is not Phase.DONE:
+            self._to(Phase.EXITING, f"stopping: {reason}")
+
+    def close(self) -> None:
+        """The run is over (the shell closed the link)."""
+        self._to(Phase.DONE)
 
     @property
     def exit_commands_pending(self) -> bool:
-        return any(p.name.startswith("DO_SET_MODE") for p in self._pending.values())
+        return self.commands.busy("mode")
+
+    def summary(self) -> dict:
+        """What :class:`RunResult` reports about the run (no private state needed outside)."""
+        out = {"reason": self.done_reason or "stopped", "flew": self.flew, "safety_hold": self.safety_hold,
+               "hold_reason": self.hold_reason, "counters": Counter(self.counters), "output": self.cfg.output,
+               "layers": layers_for(self.cfg.output)}
+        if self._t_first is not None:
+            out.update(sim_span_s=self._t_att - self._t_first if self._t_att is not None else 0.0,
+                       wall_span_s=(self._wall_att or self._wall_first) - self._wall_first)
+        if self.flew and self._wall_t0 is not None and self._t_att is not None:
+            out.update(flight_sim_s=self._t_att - self._t0, flight_wall_s=self._wall_att - self._wall_t0,
+                       t0_s=self._t0)
+        if self.flew:
+            try:
+                out["estimates"] = self.ctrl.estimates().as_dict()
+            except AttributeError:
+                pass
+        return out
 
 
 # --------------------------------------------------------------------------- the asyncio shell
 class Companion:
-    """Run a :class:`CompanionCore` over a :class:`~pmrac_mav.link.transport.Transport`.
+    """Run a :class:`CompanionCore` over an :class:`~pmrac_mav.link.autopilot.AutopilotLink` (or a bare
+    MAVLink :class:`~pmrac_mav.link.transport.Transport`, wrapped in a ``MavlinkAutopilot``).
 
     ``await Companion(...).run()`` returns a :class:`RunResult` or raises a
     :class:`CompanionError`; :meth:`stop` (also wired to SIGINT/SIGTERM with
     ``handle_signals=True``) ends it cleanly: exit command, logs flushed,
-    tasks cancelled and awaited, transport closed.
+    tasks cancelled and awaited, link closed.
     """
 
-    def __init__(self, transport: Transport, core: CompanionCore, *, handle_signals: bool = False,
+    def __init__(self, link: AutopilotLink | Transport, core: CompanionCore, *, handle_signals: bool = False,
                  exit_wait_s: float = 2.0):
-        self.transport = transport
+        if isinstance(link, Transport):
+            cfg = core.cfg
+            link = MavlinkAutopilot(link, system_id=cfg.system_id, component_id=cfg.component_id,
+                                    target_system=cfg.target_system, actuator_group=cfg.actuator_group,
+                                    actuator_range=cfg.actuator_range)
+        self.link = link
+        self.transport = getattr(link, "transport", None)
+        link.counters = core.counters  # one set of counters for the run
         self.core = core
         self.handle_signals = handle_signals
         self.exit_wait_s = exit_wait_s
         self.latency_s: deque = deque(maxlen=200_000)
-        self._rx_task: asyncio.Task | None = None
+        self._done: asyncio.Future | None = None
         self._stop_reason: str | None = None
 
     def stop(self, reason: str = "stopped") -> None:
         """Request a clean stop (safe from a signal handler)."""
         if self._stop_reason is None:
             self._stop_reason = reason
-        if self._rx_task is not None and not self._rx_task.done():
-            self._rx_task.cancel()
+        if self._done is not None and not self._done.done():
+            self._done.set_result(None)
 
     def _flush(self) -> float | None:
-        """Send the outbox in order; returns the ``perf_counter`` just after the first motor
-        setpoint went out (None if there was none), the end of the latency measurement."""
+        """Send the outbox in order; returns the ``perf_counter`` just after the first setpoint went out
+        (None if there was none), the end of the latency measurement."""
         out = self.core.outbox
         if not out:
             return None
         self.core.outbox = []
         t_sp = None
-        for msg in out:
+        send = self.link.send
+        for item in out:
             try:
-                self.transport.send_nowait(msg)
+                send(item)
             except TransportClosed:
                 return t_sp
-            if t_sp is None and msg._type == "SET_ACTUATOR_CONTROL_TARGET":
+            if t_sp is None and type(item) in (MotorCommand, RatesThrustCommand):
                 t_sp = time.perf_counter()
         return t_sp
 
-    async def _receive(self) -> None:
-        core = self.core
-        tr = self.transport
-        if tr.prefers_receiver:
-            await self._receive_callbacks()
+    def _on_sample(self, sample) -> None:
+        done = self._done
+        if done is None or done.done():
+            if sample is not None and self.core.phase is Phase.EXITING:
+                try:
+                    self.core.handle(sample, time.monotonic())  # acks of the exit command
+                except Exception as exc:  # noqa: BLE001 - the run is ending: report, do not raise in the loop
+                    self.core.counters["exit_handler_errors"] += 1
+                    self.core.say(f"warning: while stopping: {exc}")
+                self.core.outbox = [m for m in self.core.outbox if type(m) is Command]
+                self._flush()
             return
-        while core.error is None and core.done_reason is None:
-            msg = await tr.recv()
-            core.handle(msg, time.monotonic())
+        if sample is None:
+            done.set_exception(TransportClosed("link closed"))
+            return
+        core = self.core
+        try:
+            core.handle(sample, time.monotonic())
             if core.outbox:
                 t_sp = self._flush()
-                if t_sp is not None and msg.get_type() == "ATTITUDE_QUATERNION" and hasattr(msg, "t_rx_s"):
-                    self.latency_s.append(t_sp - msg.t_rx_s)
-
-    async def _receive_callbacks(self) -> None:
-        """:meth:`_receive` with each message handled in the transport's read callback (one event-loop
-        iteration per datagram instead of a queue hand-over to this task)."""
-        core = self.core
-        tr = self.transport
-        done = asyncio.get_running_loop().create_future()
-        latency = self.latency_s
-        flush = self._flush
-        mono = time.monotonic
-
-        def on_message(msg) -> None:
-            if done.done():
-                return
-            if msg is None:
-                done.set_exception(TransportClosed("transport closed"))
-                return
-            try:
-                core.handle(msg, mono())
-                if core.outbox:
-                    t_sp = flush()
-                    if t_sp is not None and msg._type == "ATTITUDE_QUATERNION":
-                        latency.append(t_sp - msg.t_rx_s)
-            except BaseException as exc:  # noqa: BLE001 - surfaces in run(), not in the event loop's log
-                done.set_exception(exc)
-                return
-            if core.error is not None or core.done_reason is not None:
-                done.set_result(None)
-
-        try:
-            while not done.done() and (queued := tr.recv_nowait()) is not None:
-                on_message(queued)
-        except TransportClosed as exc:
-            if not done.done():
-                done.set_exception(exc)
-        tr.set_receiver(on_message)
-        try:
-            await done
-        finally:
-            tr.set_receiver(None)
-
-    async def _heartbeats(self) -> None:
-        while True:
-            try:
-                self.transport.send_nowait(self.core.heartbeat())
-            except TransportClosed:
-                return
-            await asyncio.sleep(HEARTBEAT_PERIOD_S)
+                if t_sp is not None and type(sample) is AttitudeSample:
+                    self.latency_s.append(t_sp - sample.t_rx_s)
+        except BaseException as exc:  # noqa: BLE001 - surfaces in run(), not in the event loop's log
+            done.set_exception(exc)
+            return
+        if core.error is not None or core.done_reason is not None:
+            done.set_result(None)
 
     async def _ticker(self) -> None:
+        core = self.core
         while True:
-            self.core.tick(time.monotonic())
+            core.tick(time.monotonic())
             self._flush()
-            if self.core.error is not None and self._rx_task is not None:
-                self._rx_task.cancel()
-                return
+            if (core.error is not None or core.done_reason is not None) and self._done is not None \
+                    and not self._done.done():
+                self._done.set_result(None)
             await asyncio.sleep(TICK_S)
 
     async def run(self) -> RunResult:
@@ -948,63 +944,53 @@ class Companion:
                     installed.append(sig)
                 except (NotImplementedError, RuntimeError):
                     pass
-        try:
-            await self.transport.open()
-        except TransportClosed as exc:
-            raise ConnectionTimeout(str(exc)) from None
-        core.tick(time.monotonic())
-        tasks = [asyncio.create_task(self._heartbeats(), name="heartbeat"),
-                 asyncio.create_task(self._ticker(), name="ticker")]
-        self._rx_task = asyncio.create_task(self._receive(), name="receive")
+        self._done = loop.create_future()
+        if self._stop_reason is not None:
+            self._done.set_result(None)
+        self.link.set_receiver(self._on_sample)
+        ticker = None
         try:
             try:
-                await self._rx_task
-            except asyncio.CancelledError:
-                if self._stop_reason is None and core.error is None:
-                    raise  # cancelled from outside: still clean up below
+                await self.link.open()
+            except TransportClosed as exc:
+                raise ConnectionTimeout(str(exc)) from None
+            core.tick(time.monotonic())
+            ticker = asyncio.create_task(self._ticker(), name="ticker")
+            try:
+                await self._done
             except TransportClosed:
                 core.finish("link closed", time.monotonic())
             if core.error is None:
                 core.finish(self._stop_reason or core.done_reason or "stopped", time.monotonic())
                 await self._wait_exit_commands()
         finally:
-            for t in tasks:
-                t.cancel()
-            await asyncio.gather(*tasks, return_exceptions=True)
+            if ticker is not None:
+                ticker.cancel()
+                await asyncio.gather(ticker, return_exceptions=True)
             for sig in installed:
                 loop.remove_signal_handler(sig)
             if core.log is not None:
                 core.log.close()
-            await self.transport.close()
+            self.link.set_receiver(None)
+            await self.link.close()
+            if core.phase is not Phase.DONE:
+                core.close()
         if core.error is not None:
             raise core.error
-        spans = {}
-        if core._t_first is not None:
-            spans = {"sim_span_s": core._t_att - core._t_first, "wall_span_s": core._wall_att - core._wall_first}
-        if core.flew and core._wall_t0 is not None:
-            spans.update(flight_sim_s=core._t_att - core._t0, flight_wall_s=core._wall_att - core._wall_t0,
-                         t0_s=core._t0)
-        if core.flew:
-            try:
-                spans["estimates"] = core.ctrl.estimates().as_dict()
-            except AttributeError:
-                pass
-        return RunResult(reason=core.done_reason or "stopped", flew=core.flew, safety_hold=core.safety_hold,
-                         counters=Counter(core.counters), latency_s=list(self.latency_s), **spans)
+        s = core.summary()
+        s["latency_s"] = list(self.latency_s)
+        return RunResult(**{k: v for k, v in s.items() if k in RunResult.__dataclass_fields__})
 
     async def _wait_exit_commands(self) -> None:
         """Give the exit command (land/hold) a moment to be acknowledged; no more setpoints."""
         deadline = time.monotonic() + self.exit_wait_s
+        core = self.core
+        core.outbox = [m for m in core.outbox if type(m) is Command]
         self._flush()
-        while self.core.exit_commands_pending and time.monotonic() < deadline:
-            try:
-                msg = await asyncio.wait_for(self.transport.recv(), timeout=max(0.01, deadline - time.monotonic()))
-            except (asyncio.TimeoutError, TransportClosed):
-                break
-            if msg.get_type() in ("COMMAND_ACK", "HEARTBEAT"):
-                self.core.handle(msg, time.monotonic())
-            self.core.tick(time.monotonic())
-            self.core.outbox = [m for m in self.core.outbox if m.get_type() != "SET_ACTUATOR_CONTROL_TARGET"]
+        while core.exit_commands_pending and time.monotonic() < deadline and not self.link.closed:
+            await asyncio.sleep(0.01)
+            core.tick(time.monotonic())
+            core.outbox = [m for m in core.outbox if type(m) is Command]
             self._flush()
 
 
