@@ -31,7 +31,7 @@ import math
 import os
 import sys
 
-DEFAULT_SCENARIO = "configs/scenarios/thesis_rotor3_wind.toml"
+DEFAULT_SCENARIO = "thesis_rotor3_wind"
 BENCH_CONTROLLER = "hierarchical"
 KEYS = ("lockstep_rtf", "latency_p50_us", "latency_p99_us", "latency_sitl_p50_us", "latency_sitl_p99_us",
         "companion_peak_rss_mb", "sitl_peak_rss_mb", "inner_hz", "simulated_s", "wall_s")

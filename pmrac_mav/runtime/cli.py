@@ -29,16 +29,68 @@ EXIT_SAFETY_HOLD = 3
 DEFAULT_VEHICLE_NAME = "px4_sih_quadx.toml"
 DEFAULT_COMPANION_URL = "udpin:0.0.0.0:14540"
 DEFAULT_GCS_URL = "udpin:0.0.0.0:14550"
+OUTPUT_CHOICES = ("actuators-mavlink", "rates-mavlink", "actuators-dds")
 
 
 def default_vehicle_path() -> Path:
     """The PX4 SIH quad-X vehicle file (repository checkout or installed package data)."""
-    here = Path(__file__).resolve()
-    for cand in (here.parents[2] / "configs" / "vehicles" / DEFAULT_VEHICLE_NAME,
-                 here.parents[1] / "data" / DEFAULT_VEHICLE_NAME):
-        if cand.is_file():
-            return cand
-    raise ValueError(f"default vehicle file {DEFAULT_VEHICLE_NAME} not found; pass --vehicle FILE")
+    from ..resources import find_vehicle
+
+    return find_vehicle()
+
+
+def check_number(flag: str, value, lo: float | None = None, hi: float | None = None, *,
+                 lo_open: bool = False) -> None:
+    """One-line ValueError (exit 2) unless ``value`` is None or a finite number in range."""
+    if value is None:
+        return
+    ok = isinstance(value, (int, float)) and math.isfinite(value)
+    if ok and lo is not None:
+        ok = value > lo if lo_open else value >= lo
+    if ok and hi is not None:
+        ok = value <= hi
+    if not ok:
+        lo_txt = "" if lo is None else (f"> {lo:g}" if lo_open else f">= {lo:g}")
+        hi_txt = "" if hi is None else f"<= {hi:g}"
+        rng = " and ".join(t for t in (lo_txt, hi_txt) if t)
+        raise ValueError(f"{flag} must be a finite number{' ' + rng if rng else ''}, got {value!r}")
+
+
+def check_writable(flag: str, path) -> None:
+    """One-line ValueError (exit 2) if ``path`` cannot be written (checked before anything starts)."""
+    if not path:
+        return
+    p = Path(path)
+    if p.is_dir():
+        raise ValueError(f"{flag} {path}: is a directory")
+    existed = p.exists()
+    try:
+        p.parent.mkdir(parents=True, exist_ok=True)
+        with p.open("a"):
+            pass
+    except OSError as exc:
+        raise ValueError(f"{flag} {path}: cannot write: {exc.strerror or exc}") from None
+    if not existed:
+        try:
+            p.unlink()
+        except OSError:
+            pass
+
+
+def signing_key_of(args) -> bytes | None:
+    """The key of ``--signing-key FILE`` (SigningError, a ValueError, on a bad file: exit 2)."""
+    path = getattr(args, "signing_key", None)
+    if not path:
+        return None
+    from ..link.signing import load_key
+
+    return load_key(path)
+
+
+def _add_signing(p) -> None:
+    p.add_argument("--signing-key", metavar="FILE",
+                   help="MAVLink 2 signing: sign every frame, accept only frames signed with this key (file: 64 hex "
+                        "digits, base64 of 32 bytes, or a passphrase as in MAVProxy 'signing setup'; mode 600)")
 
 
 def peak_rss_mb() -> float | None:
@@ -62,17 +114,24 @@ def _say(prefix: str, quiet: bool = False):
     return lambda text: print(f"{prefix}: {text}", file=sys.stderr, flush=True)
 
 
-def _key_values(items, what: str, cast=float) -> dict:
+def _key_values(items, what: str, cast=float, lo: float | None = None, hi: float | None = None) -> dict:
     out = {}
     for item in items or ():
         name, sep, value = item.partition("=")
         if not sep or not name:
             raise ValueError(f"{what}: expected NAME=VALUE, got {item!r}")
         try:
-            out[name.strip()] = cast(value)
+            v = cast(value)
         except ValueError:
             raise ValueError(f"{what}: {name}: not a number: {value!r}") from None
+        if lo is not None or hi is not None:
+            check_number(f"{what} {name.strip()}", v, lo, hi)
+        out[name.strip()] = v
     return out
+
+
+MAX_STREAM_HZ = 2000.0
+"""Highest stream rate ``sitl --rate`` accepts (the companion's inner loop asks for at most as much)."""
 
 
 # --------------------------------------------------------------------------- sitl
@@ -89,7 +148,14 @@ def cmd_sitl(args) -> int:
     urls = args.connect or list(DEFAULT_URLS)
     for u in urls:
         parse_url(u)  # bad URL: one-line ValueError
-    rates = _key_values(args.rate, "--rate")
+    check_number("--speed", args.speed, 0.0, 1000.0, lo_open=True)
+    check_number("--duration", args.duration, 0.0)
+    check_number("--lockstep-timeout", args.lockstep_timeout, 0.0, 3600.0, lo_open=True)
+    check_number("--timeline-delay", args.timeline_delay, 0.0)
+    check_writable("--log", args.log)
+    check_writable("--stats", args.stats)
+    key = signing_key_of(args)
+    rates = _key_values(args.rate, "--rate", lo=0.0, hi=MAX_STREAM_HZ)
     unknown = set(rates) - set(DEFAULT_RATES_HZ)
     if unknown:
         raise ValueError(f"--rate: unknown stream {sorted(unknown)[0]} (known: {', '.join(DEFAULT_RATES_HZ)})")
@@ -104,13 +170,34 @@ def cmd_sitl(args) -> int:
     vehicle = None
     if scenario is None:
         vehicle = load_vehicle(args.vehicle or default_vehicle_path())
-    sitl = build_sitl(scenario=scenario, vehicle=vehicle, seed=args.seed, lockstep=args.lockstep,
-                      lockstep_timeout_s=args.lockstep_timeout, options=opts, log=say,
-                      sensors=SensorsConfig(enabled=False) if args.perfect_sensors else None)
+    kwargs = dict(scenario=scenario, vehicle=vehicle, seed=args.seed, lockstep=args.lockstep,
+                  lockstep_timeout_s=args.lockstep_timeout, options=opts, log=say,
+                  sensors=SensorsConfig(enabled=False) if args.perfect_sensors else None)
+    if args.dds_domain is not None:
+        if not 0 <= args.dds_domain <= 232:
+            raise ValueError(f"--dds-domain must be 0..232 (DDS domain id), got {args.dds_domain}")
+        if key is not None:
+            raise ValueError("--signing-key signs MAVLink; the DDS face is not MAVLink (use DDS Security or a "
+                             "private network)")
+        from pmrac_mav.link.dds import DdsUnavailable
+        from sitl.dds_face import build_dds_sitl
+
+        try:
+            sitl = build_dds_sitl(**kwargs, domain_id=args.dds_domain)
+        except DdsUnavailable as exc:
+            raise ValueError(str(exc)) from None
+    else:
+        if key is not None:
+            import inspect
+
+            if "signing_key" not in inspect.signature(build_sitl).parameters:
+                raise ValueError("--signing-key: this SITL build cannot sign MAVLink yet")
+            kwargs["signing_key"] = key
+        sitl = build_sitl(**kwargs)
     if not args.lockstep and args.speed != 1.0:
         sitl.clock.speed = args.speed
     try:
-        sitl.open(urls)
+        sitl.open(urls) if args.dds_domain is None else sitl.open()
     except OSError as exc:
         sitl.close()
         return _fail("sitl", f"cannot open a link: {exc.strerror or exc}")
@@ -177,22 +264,43 @@ def _add_sitl(sub) -> None:
     p.add_argument("--log", metavar="FILE", help="truth log CSV (50 Hz of simulated time)")
     p.add_argument("--duration", type=float, default=0.0, metavar="S", help="stop after S s of simulated time")
     p.add_argument("--stats", metavar="FILE", help="write counters, answer latency and peak memory as JSON at exit")
+    p.add_argument("--dds-domain", type=int, metavar="N", help="speak uXRCE-DDS (PX4's topics, a native DDS "
+                   "participant in domain N) instead of MAVLink (needs the dds extra)")
+    _add_signing(p)
     p.add_argument("--quiet", action="store_true", help="no status lines on stderr")
     p.set_defaults(func=cmd_sitl)
 
 
 # --------------------------------------------------------------------------- run
 def build_companion(args):
-    """(transport, core) for ``run``: controller, reference and runtime settings from the flags."""
+    """(link, core) for ``run``: controller, reference, runtime settings and autopilot link from the flags."""
     from dataclasses import replace
 
     from ..config.controller import load_controller_config
     from ..config.scenario import load_scenario
     from ..config.vehicle import load_vehicle
     from ..controller import Controller
+    from ..jit import is_cached
+    from ..core.step import inner_step, outer_step
+    from ..link.autopilot import MavlinkAutopilot
+    from ..link.transport import PymavlinkTransport, parse_url
     from .companion import CompanionCore, CompanionLog, runtime_config_from_toml, warm_up
-    from ..link.transport import PymavlinkTransport
 
+    for flag, path in (("--log", args.log), ("--tlog", args.tlog), ("--stats", args.stats)):
+        check_writable(flag, path)
+    key = signing_key_of(args)
+    output = args.output or "actuators-mavlink"
+    if output not in OUTPUT_CHOICES:
+        raise ValueError(f"--output must be one of {', '.join(OUTPUT_CHOICES)}, got {output!r}")
+    if output == "rates-mavlink":
+        raise ValueError("--output rates-mavlink is not available in this build yet (use actuators-mavlink)")
+    if output == "actuators-dds":
+        if key is not None:
+            raise ValueError("--signing-key signs MAVLink; DDS needs DDS Security or a private network")
+        if args.tlog:
+            raise ValueError("--tlog records MAVLink traffic; there is none with --output actuators-dds")
+    else:
+        parse_url(args.connect)
     scenario = load_scenario(args.scenario) if args.scenario else None
     if args.vehicle:
         vehicle = load_vehicle(args.vehicle)
@@ -207,10 +315,11 @@ def build_companion(args):
     overrides = dict(
         system_id=args.system_id, target_system=args.target_system, arm=args.arm or None,
         offboard=args.offboard or None, duration_s=args.duration, flight_duration_s=args.flight_duration,
-        inner_hz=args.inner_hz,
+        inner_hz=args.inner_hz, output=args.output,
         outer_hz=args.outer_hz, estimates_hz=args.estimates_hz, lockstep=args.lockstep or None,
         attitude_timeout_s=args.attitude_timeout, position_timeout_s=args.position_timeout,
-        connect_timeout_s=args.connect_timeout, on_exit=args.on_exit, hover_alt_m=args.hover_alt,
+        connect_timeout_s=args.connect_timeout, heartbeat_timeout_s=args.heartbeat_timeout,
+        on_exit=args.on_exit, hover_alt_m=args.hover_alt,
         takeoff_s=args.takeoff, actuator_group=args.actuator_group, actuator_range=args.actuator_range,
         stream_before_offboard_s=args.stream_before_offboard)
     if scenario is not None:
@@ -221,43 +330,92 @@ def build_companion(args):
         if args.takeoff is None:
             overrides["takeoff_s"] = scenario.reference.takeoff_s
     cfg = runtime_config_from_toml(args.runtime_config, **overrides)
+    say = _say("run", args.quiet)
     controller = Controller(vehicle, ctrl_cfg, architecture=args.controller)
+    # every kernel the controller needs, before connecting (a first flight must not compile after arming)
+    if not (is_cached(inner_step) and is_cached(outer_step)):
+        say("compiling kernels (first run only, typically 15-60 s) ...")
     warm_up(controller)
     log = None
     if args.log:
         log = CompanionLog(args.log, {
             "source": "pmrac-mav run", "controller": args.controller, "vehicle": vehicle.name,
             "scenario": scenario.name if scenario else "companion", "connect": args.connect,
-            "inner_hz": cfg.inner_hz, "outer_hz": cfg.outer_hz,
+            "output": cfg.output, "inner_hz": cfg.inner_hz, "outer_hz": cfg.outer_hz,
             "note": "pos/vel/attitude are the autopilot's estimates; truth columns are NaN"})
-    core = CompanionCore(controller, cfg, reference=scenario.reference if scenario else None, log=log,
-                         say=_say("run", args.quiet))
-    transport = PymavlinkTransport(args.connect, source_system=cfg.system_id,
-                                   source_component=cfg.component_id, tlog=args.tlog,
-                                   connect_timeout_s=cfg.connect_timeout_s)
-    return transport, core
+    core = CompanionCore(controller, cfg, reference=scenario.reference if scenario else None, log=log, say=say)
+    if cfg.output == "actuators-dds":
+        from ..link.dds import DdsAutopilot
+
+        iface = args.dds_interface if args.dds_interface != "" else None
+        link = DdsAutopilot(domain_id=args.dds_domain, namespace=args.dds_namespace, interface=iface,
+                            inner=args.dds_inner, rotor_xy=[(r.x_m, r.y_m) for r in vehicle.rotors],
+                            system_id=cfg.system_id, component_id=cfg.component_id,
+                            target_system=cfg.target_system)
+        say(link.notes)
+    else:
+        transport = PymavlinkTransport(args.connect, source_system=cfg.system_id,
+                                       source_component=cfg.component_id, tlog=args.tlog,
+                                       connect_timeout_s=cfg.connect_timeout_s)
+        if key is not None:
+            transport.enable_signing(key)
+        link = MavlinkAutopilot(transport, system_id=cfg.system_id, component_id=cfg.component_id,
+                                target_system=cfg.target_system, actuator_group=cfg.actuator_group,
+                                actuator_range=cfg.actuator_range)
+    from .companion import layers_for
+
+    say(f"output {cfg.output}: on the companion: {', '.join(layers_for(cfg.output))}"
+        + ("; PX4's rate loop and allocator close the inner loop, adaptive allocation off"
+           if cfg.output == "rates-mavlink" else ""))
+    return link, core
+
+
+def link_figures(link) -> dict:
+    """What the link dropped at its edge: signing counters, datagrams from foreign addresses."""
+    tr = getattr(link, "transport", None)
+    out = {}
+    stats = getattr(tr, "signing_stats", None)
+    if stats is not None:
+        out["signing"] = stats.as_dict()
+    if tr is not None and hasattr(tr, "foreign_datagrams"):
+        out["foreign_datagrams"] = tr.foreign_datagrams
+    return out
 
 
 def cmd_run(args) -> int:
     """The companion flight controller process."""
-    from .companion import Companion, CompanionError
+    from .companion import Companion, CompanionError, ConnectionTimeout
 
-    transport, core = build_companion(args)
-    comp = Companion(transport, core, handle_signals=True)
+    link, core = build_companion(args)
+    comp = Companion(link, core, handle_signals=True)
     try:
         result = asyncio.run(comp.run())
+    except ConnectionTimeout as exc:
+        diag = link.diagnose() if hasattr(link, "diagnose") else None
+        return _fail("run", diag or exc)
     except (CompanionError, OSError) as exc:
         return _fail("run", exc)
+    except RuntimeError as exc:  # the DDS link's typed errors (the dds extra is optional)
+        if type(exc).__name__ == "DdsUnavailable":
+            print(f"pmrac-mav run: error: {exc}", file=sys.stderr, flush=True)
+            return 2
+        if type(exc).__name__ == "DdsError":
+            return _fail("run", exc)
+        raise
     lat = result.latency_percentiles_ms()
     summary = {"reason": result.reason, "flew": result.flew, "safety_hold": result.safety_hold,
+               "hold_reason": result.hold_reason, "output": result.output, "layers": result.layers,
                "counters": dict(result.counters), "latency_ms": lat, "sim_span_s": result.sim_span_s,
                "wall_span_s": result.wall_span_s, "realtime_factor": result.realtime_factor,
                "flight_sim_s": result.flight_sim_s, "flight_wall_s": result.flight_wall_s,
                "flight_realtime_factor": result.flight_realtime_factor, "t0_s": result.t0_s,
-               "estimates_final": result.estimates, "peak_rss_mb": peak_rss_mb()}
+               "estimates_final": result.estimates, "peak_rss_mb": peak_rss_mb(), **link_figures(link)}
     if args.stats:
-        Path(args.stats).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.stats).write_text(json.dumps(summary, indent=1) + "\n")
+        try:
+            Path(args.stats).parent.mkdir(parents=True, exist_ok=True)
+            Path(args.stats).write_text(json.dumps(summary, indent=1) + "\n")
+        except OSError as exc:
+            return _fail("run", f"--stats {args.stats}: {exc.strerror or exc}")
     if not args.quiet:
         lat_text = (f", telemetry->setpoint p50 {lat['p50']:.3f} ms p99 {lat['p99']:.3f} ms" if lat else "")
         rtf = result.realtime_factor
@@ -313,6 +471,19 @@ def _add_run(sub) -> None:
     p.add_argument("--hover-alt", type=float, metavar="M", help="without a scenario: hover this high above the "
                    f"take-off point (default {C.DEFAULT_HOVER_ALT_M:g})")
     p.add_argument("--takeoff", type=float, metavar="S", help=f"take-off climb time (default {C.DEFAULT_TAKEOFF_S:g})")
+    p.add_argument("--heartbeat-timeout", type=float, metavar="S",
+                   help=f"autopilot heartbeat lost this long = exit 1 (default {C.DEFAULT_HEARTBEAT_TIMEOUT_S:g})")
+    p.add_argument("--output", metavar="MODE",
+                   help="actuators-mavlink (default: per-motor SET_ACTUATOR_CONTROL_TARGET, PX4 <= v1.13), "
+                        "rates-mavlink (SET_ATTITUDE_TARGET body rates + thrust: PX4's rate loop and allocator, "
+                        "adaptive allocation off) or actuators-dds (per-motor actuator_motors over uXRCE-DDS)")
+    p.add_argument("--dds-domain", type=int, default=0, metavar="N", help="DDS domain (PX4 UXRCE_DDS_DOM_ID, default 0)")
+    p.add_argument("--dds-namespace", default="", metavar="NS", help="PX4 topic namespace (default none)")
+    p.add_argument("--dds-interface", default="127.0.0.1", metavar="ADDR",
+                   help="network interface for DDS (default 127.0.0.1; '' = leave CYCLONEDDS_URI alone)")
+    p.add_argument("--dds-inner", choices=("odometry", "imu"), default="odometry",
+                   help="inner loop on vehicle_odometry (default) or sensor_combined gyro with propagated attitude")
+    _add_signing(p)
     p.add_argument("--system-id", type=int, help="our MAVLink system id (default 1, the vehicle's)")
     p.add_argument("--target-system", type=int, help="autopilot system id (default: the first heard)")
     p.add_argument("--actuator-group", type=int, help="SET_ACTUATOR_CONTROL_TARGET group_mlx (default 0)")
@@ -340,6 +511,14 @@ def _check_inject_args(args) -> None:
         finite_in("--from", args.from_deg, -360.0, 360.0, " deg")
         finite_in("--turb", args.turb, 0.0, 50.0, " m/s")
         finite_in("--tc", args.tc, 0.0, 3600.0, " s")
+    check_number("--timeout", args.timeout, 0.0, 3600.0, lo_open=True)
+    parse_url_or_fail(args.connect)
+
+
+def parse_url_or_fail(url: str) -> None:
+    from ..link.transport import parse_url
+
+    parse_url(url)  # one-line ValueError
 
 
 def cmd_inject(args) -> int:
@@ -350,7 +529,9 @@ def cmd_inject(args) -> int:
             backend = args.backend if args.backend != "auto" else ("mavsdk" if args.efficiency is None else "pymavlink")
         else:
             backend = "pymavlink" if args.backend == "auto" else args.backend
-        inj = make_injector(args.connect, backend, timeout_s=args.timeout, verbose=args.verbose)
+        if key is not None and args.backend == "auto":
+            backend = "pymavlink"  # MAVSDK's Python API cannot sign
+        inj = make_injector(args.connect, backend, timeout_s=args.timeout, verbose=args.verbose, signing_key=key)
         async with inj:
             if args.what == "motor":
                 if args.efficiency is not None:
@@ -363,6 +544,7 @@ def cmd_inject(args) -> int:
                     + (f", turbulence {args.turb:g} m/s" if args.turb is not None else ""))
 
     _check_inject_args(args)
+    key = signing_key_of(args)
     try:
         done = asyncio.run(go())
     except (InjectError, OSError) as exc:
@@ -375,11 +557,16 @@ def cmd_profile_play(args) -> int:
     from ..config.scenario import load_scenario
     from .inject import InjectError, make_injector, play_profile
 
+    check_number("--timeout", args.timeout, 0.0, 3600.0, lo_open=True)
+    check_number("--delay", args.delay, 0.0, 1e6)
+    parse_url_or_fail(args.connect)
+    key = signing_key_of(args)
     sc = load_scenario(args.file)
     delay = args.delay if args.delay is not None else (0.0 if sc.initial.on_ground else sc.reference.takeoff_s)
 
     async def go():
-        async with make_injector(args.connect, args.backend, timeout_s=args.timeout, verbose=args.verbose) as inj:
+        async with make_injector(args.connect, args.backend, timeout_s=args.timeout, verbose=args.verbose,
+                                 signing_key=key) as inj:
             return await play_profile(sc.events, inj, start=args.start, delay_s=delay,
                                       say=_say("profile", args.quiet))
 
@@ -410,6 +597,7 @@ def _add_inject(sub) -> None:
     common.add_argument("--timeout", type=float, default=DEFAULT_TIMEOUT_S, metavar="S",
                         help=f"connection / answer timeout (default {DEFAULT_TIMEOUT_S:g})")
     common.add_argument("--verbose", action="store_true", help="show MAVSDK's own log")
+    _add_signing(common)
     what = p.add_subparsers(dest="what", metavar="EVENT")
     what.required = True
     m = what.add_parser("motor", parents=[common], help="motor N --efficiency X | --off | --on")
@@ -447,6 +635,7 @@ def _add_profile(sub) -> None:
     pl.add_argument("--timeout", type=float, default=DEFAULT_TIMEOUT_S, metavar="S",
                     help=f"connection / answer timeout (default {DEFAULT_TIMEOUT_S:g})")
     pl.add_argument("--verbose", action="store_true", help="show MAVSDK's own log")
+    _add_signing(pl)
     pl.add_argument("--quiet", action="store_true", help="no progress lines")
     pl.set_defaults(func=cmd_profile_play)
 
@@ -456,10 +645,18 @@ def cmd_fly(args) -> int:
     """SITL and companion as two processes over loopback UDP; fly the scenario; summary."""
     from .fly import FlyError, fly, format_summary
 
+    check_number("--duration", args.duration, 0.0, 1e6, lo_open=True)
+    if args.log_dir:
+        d = Path(args.log_dir)
+        if d.exists() and not d.is_dir():
+            raise ValueError(f"--log-dir {args.log_dir}: not a directory")
+        check_writable("--log-dir", d / "truth.csv")
+    signing_key_of(args)  # a bad key file: one line, exit 2, before anything starts
     try:
         res = fly(args.scenario, controller=args.controller, lockstep=not args.realtime, log_dir=args.log_dir,
                   duration_s=args.duration, seed=args.seed, perfect_sensors=args.perfect_sensors,
-                  gcs_url=args.gcs, say=_say("fly", args.quiet or args.json))
+                  gcs_url=args.gcs, output=args.output or "actuators-mavlink", signing_key_file=args.signing_key,
+                  say=_say("fly", args.quiet or args.json))
     except (FlyError, OSError) as exc:
         return _fail("fly", exc)
     print(json.dumps(res.summary) if args.json else format_summary(res.summary), flush=True)
@@ -487,6 +684,9 @@ def _add_fly(sub) -> None:
     p.add_argument("--seed", type=int, help="override the scenario's RNG seed")
     p.add_argument("--perfect-sensors", action="store_true", help="no sensor noise or bias")
     p.add_argument("--gcs", metavar="URL", help="also stream to a ground station, e.g. udpout:127.0.0.1:14550")
+    p.add_argument("--output", metavar="MODE", help="actuators-mavlink (default), rates-mavlink or actuators-dds "
+                   "(see 'pmrac-mav run --help')")
+    _add_signing(p)
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     p.set_defaults(func=cmd_fly)

@@ -46,7 +46,7 @@ LOCKSTEP_WALL_PER_SIM_S = 5.0
 REALTIME_WALL_PER_SIM_S = 2.0
 STOP_WAIT_S = 30.0
 POLL_S = 0.05
-ROOT = Path(__file__).resolve().parents[2]
+PROGRESS_EVERY_S = 2.0
 
 
 class FlyError(RuntimeError):
@@ -120,7 +120,8 @@ def flight_span(scenario, duration_s: float | None = None) -> tuple[float, float
 def fly(scenario_path: str | Path, *, controller: str = DEFAULT_CONTROLLER, lockstep: bool = True,
         log_dir: str | Path | None = None, duration_s: float | None = None, seed: int | None = None,
         perfect_sensors: bool = False, gcs_url: str | None = None, wall_timeout_s: float | None = None,
-        sitl_args: tuple = (), run_args: tuple = (), say=None) -> FlightResult:
+        sitl_args: tuple = (), run_args: tuple = (), output: str = "actuators-mavlink",
+        signing_key_file: str | Path | None = None, say=None) -> FlightResult:
     """Fly ``scenario_path`` over loopback UDP MAVLink; see the module docstring.
 
     Raises ``ValueError`` / ``ConfigError`` on bad input (before starting
@@ -130,9 +131,13 @@ def fly(scenario_path: str | Path, *, controller: str = DEFAULT_CONTROLLER, lock
     """
     from ..config.scenario import load_scenario
     from ..link.transport import free_udp_port, parse_url
+    from ..resources import find_scenario
+    from .config import OUTPUTS
 
     say = say or (lambda text: None)
-    path = Path(scenario_path).resolve()
+    if output not in OUTPUTS:
+        raise ValueError(f"--output must be one of {', '.join(OUTPUTS)}, got {output!r}")
+    path = find_scenario(scenario_path)
     sc = load_scenario(path)
     scen_s, flight_s = flight_span(sc, duration_s)
     if gcs_url:
@@ -153,6 +158,15 @@ def fly(scenario_path: str | Path, *, controller: str = DEFAULT_CONTROLLER, lock
     ls = ["--lockstep"] if lockstep else []
     s_args = ["sitl", *ls, "--scenario", str(path), "--connect", f"udpout:127.0.0.1:{port}",
               "--log", str(truth), "--stats", str(sitl_stats)]
+    o_args = ["--output", output]
+    if output == "actuators-dds":
+        domain = 100 + os.getpid() % 100  # one DDS domain per run: parallel flights do not meet
+        s_args += ["--dds-domain", str(domain)]
+        o_args += ["--dds-domain", str(domain)]
+    if signing_key_file is not None:
+        key_arg = ["--signing-key", str(Path(signing_key_file).resolve())]
+        s_args += key_arg
+        o_args += key_arg
     if gcs_url:
         s_args += ["--connect", gcs_url]
     if seed is not None:
@@ -161,7 +175,7 @@ def fly(scenario_path: str | Path, *, controller: str = DEFAULT_CONTROLLER, lock
         s_args += ["--perfect-sensors"]
     c_args = ["run", *ls, "--connect", f"udpin:127.0.0.1:{port}", "--scenario", str(path),
               "--controller", controller, "--arm", "--offboard", "--flight-duration", repr(flight_s),
-              "--log", str(comp_log), "--stats", str(comp_stats), "--on-exit", "land"]
+              "--log", str(comp_log), "--stats", str(comp_stats), "--on-exit", "land", *o_args]
     if wall_timeout_s is None:
         per = LOCKSTEP_WALL_PER_SIM_S if lockstep else REALTIME_WALL_PER_SIM_S
         wall_timeout_s = STARTUP_WALL_S + per * (flight_s + 5.0)
@@ -171,11 +185,13 @@ def fly(scenario_path: str | Path, *, controller: str = DEFAULT_CONTROLLER, lock
         comp = _Child("companion", c_args + list(run_args), out / "companion.out")
         say(f"sitl pid {sitl.pid}, companion pid {comp.pid}, udp port {port}, logs in {out}")
         deadline = time.monotonic() + wall_timeout_s
+        progress = _Progress(truth, scen_s, say)
         while comp.running():
             if not sitl.running():
                 raise FlyError(f"the SITL exited ({sitl.p.returncode}) during the flight: {sitl.last_line()}")
             if time.monotonic() > deadline:
                 raise FlyError(f"the flight did not finish within {wall_timeout_s:.0f} s of wall time")
+            progress.poll()
             time.sleep(POLL_S)
         rc = comp.stop()
         if rc != 0:
@@ -198,6 +214,61 @@ def fly(scenario_path: str | Path, *, controller: str = DEFAULT_CONTROLLER, lock
     if tmp is not None:
         tmp.cleanup()
     return res
+
+
+class _Progress:
+    """Progress lines while flying (every :data:`PROGRESS_EVERY_S` of wall time, from the SITL's truth
+    log tail): scenario time, real-time factor, estimated time left."""
+
+    def __init__(self, truth: Path, scen_s: float, say):
+        self.truth, self.scen_s, self.say = truth, scen_s, say
+        self.start = time.monotonic()
+        self.next = self.start + PROGRESS_EVERY_S
+        self.col: int | None = None
+        self.first: tuple[float, float] | None = None   # (wall, scenario time) of the first reading
+
+    def _scenario_time(self) -> float | None:
+        try:
+            with self.truth.open("rb") as fh:
+                if self.col is None:
+                    header = fh.readline().decode("ascii", "replace").strip().split(",")
+                    if "scenario_t_s" not in header:
+                        return None
+                    self.col = header.index("scenario_t_s")
+                fh.seek(0, 2)
+                size = fh.tell()
+                fh.seek(max(0, size - 4096))
+                lines = fh.read().decode("ascii", "replace").splitlines()
+        except OSError:
+            return None
+        for line in reversed(lines[1:] if len(lines) > 1 else []):
+            cells = line.split(",")
+            if len(cells) > self.col:
+                try:
+                    v = float(cells[self.col])
+                except ValueError:
+                    continue
+                return v if math.isfinite(v) else None
+        return None
+
+    def poll(self) -> None:
+        now = time.monotonic()
+        if now < self.next:
+            return
+        self.next = now + PROGRESS_EVERY_S
+        t = self._scenario_time()
+        if t is None or t < 0.0:
+            self.say(f"{now - self.start:.0f} s: starting up / taking off")
+            return
+        if self.first is None:
+            self.first = (now, t)
+            self.say(f"scenario t = {t:.1f} / {self.scen_s:g} s")
+            return
+        w0, t0 = self.first
+        rtf = (t - t0) / (now - w0) if now > w0 and t > t0 else None
+        eta = (self.scen_s - t) / rtf if rtf else None
+        self.say(f"scenario t = {t:.1f} / {self.scen_s:g} s"
+                 + (f", {rtf:.1f}x real time, about {eta:.0f} s left" if rtf and eta is not None else ""))
 
 
 # --------------------------------------------------------------------------- logs
@@ -243,6 +314,7 @@ def summarise(sc, truth_path: Path, scen_s: float, cst: dict, sst: dict, *, cont
     truth = read_truth(truth_path) if Path(truth_path).is_file() else {}
     t, pos = truth_on_scenario_time(truth, scen_s)
     out: dict = {"scenario": sc.name, "controller": controller, "clock": "lockstep" if lockstep else "real time",
+                 "output": cst.get("output"), "layers": cst.get("layers"),
                  "duration_s": float(t[-1]) if t.size else 0.0}
     if t.size:
         traj = scenario_reference(sc)
@@ -292,7 +364,8 @@ def format_summary(s: dict) -> str:
         return f"{v:.{nd}f}{unit}"
 
     rows = [
-        ("scenario", f"{s['scenario']} ({s['controller']}, {s['clock']}, over UDP MAVLink)"),
+        ("scenario", f"{s['scenario']} ({s['controller']}, {s['clock']}, output {s.get('output') or '-'})"),
+        ("on the companion", ", ".join(s.get("layers") or []) or "-"),
         ("flown", f"{f(s.get('duration_s'), ' s', 2)} of scenario time"
                   + (f" in {s['flight_wall_s']:.1f} s wall ({s['realtime_factor']:.1f}x real time)"
                      if s.get("flight_wall_s") and s.get("realtime_factor") else "")),

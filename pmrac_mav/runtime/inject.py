@@ -120,10 +120,12 @@ class PymavlinkInjector(Injector):
     """Injection over a :class:`PymavlinkTransport` (or any transport, for tests)."""
 
     def __init__(self, url: str | None = None, *, transport=None, timeout_s: float = DEFAULT_TIMEOUT_S,
-                 retries: int = DEFAULT_RETRIES, target_system: int = 0):
+                 retries: int = DEFAULT_RETRIES, target_system: int = 0, signing_key: bytes | None = None):
         if transport is None:
             transport = PymavlinkTransport(url or DEFAULT_CONNECT_URL, source_system=GCS_SYSTEM_ID,
                                            source_component=GCS_COMPONENT_ID)
+        if signing_key is not None:
+            transport.enable_signing(signing_key)
         self.transport = transport
         self.timeout_s = float(timeout_s)
         self.retries = int(retries)
@@ -306,10 +308,13 @@ class MavsdkInjector(Injector):
 
 
 def make_injector(url: str, backend: str = "pymavlink", *, timeout_s: float = DEFAULT_TIMEOUT_S,
-                  verbose: bool = False) -> Injector:
+                  verbose: bool = False, signing_key: bytes | None = None) -> Injector:
+    """An injector; ``signing_key``: sign every frame and accept only signed ones (pymavlink backend)."""
     if backend == "pymavlink":
-        return PymavlinkInjector(url, timeout_s=timeout_s)
+        return PymavlinkInjector(url, timeout_s=timeout_s, signing_key=signing_key)
     if backend == "mavsdk":
+        if signing_key is not None:
+            raise InjectError("MAVSDK's Python API cannot sign MAVLink: use --backend pymavlink with --signing-key")
         return MavsdkInjector(url, timeout_s=timeout_s, verbose=verbose)
     raise InjectError(f"backend must be pymavlink or mavsdk, got {backend!r}")
 
@@ -352,11 +357,11 @@ async def play_profile(events, injector: Injector, *, start: str = "now", delay_
     events = tuple(sorted(events, key=lambda e: e.t_s))
     for ev in events:
         if ev.type == "payload":
-            say(f"profile: t={ev.t_s:g}s payload event cannot be sent over MAVLink: skipped")
+            say(f"t={ev.t_s:g}s payload event cannot be sent over MAVLink: skipped")
         if ev.type in ("wind", "gust"):
             vec = getattr(ev, "mean_ned_m_s", None) or getattr(ev, "amplitude_ned_m_s", None)
             if vec is not None and abs(vec[2]) > 1e-9:
-                say(f"profile: t={ev.t_s:g}s vertical wind component dropped (SIM_WIND_* are horizontal)")
+                say(f"t={ev.t_s:g}s vertical wind component dropped (SIM_WIND_* are horizontal)")
     wall0 = time.monotonic()
 
     def now() -> float:
@@ -374,7 +379,7 @@ async def play_profile(events, injector: Injector, *, start: str = "now", delay_
     end = profile_end_s(events)
     sent = 0
     cur = profile_state((), 0.0)  # the nominal state: only changes are sent
-    say(f"profile: {len(events)} events over {end:g} s (vehicle clock: {injector.vehicle_time_s() is not None})")
+    say(f"{len(events)} events over {end:g} s (vehicle clock: {injector.vehicle_time_s() is not None})")
     times = sorted({ev.t_s for ev in events})
     next_t = 0.0
     while True:
@@ -401,7 +406,7 @@ async def play_profile(events, injector: Injector, *, start: str = "now", delay_
                 await injector.wind(s1, d1)
                 sent += 2
             if want != cur:
-                say(f"profile: t={t:6.2f}s eff={np.round(want['eff'], 3).tolist()} off={want['off']} "
+                say(f"t={t:6.2f}s eff={np.round(want['eff'], 3).tolist()} off={want['off']} "
                     f"wind={s1:.2f} m/s from {d1:.0f} deg")
             cur = want
             if t > end:
