@@ -352,7 +352,7 @@ def test_setpoints_drive_motors_only_when_armed_in_offboard(vehicle_cfg):
     # a non-linear thrust curve (THR_MDL_FAC-style): T = T_max (f c^2 + (1 - f) c)
     curved = vehicle_cfg.with_changes(thrust_curve_factor=0.5)
     sitl2 = make_sitl(curved)
-    sitl2.armed, sitl2.custom_mode = True, PX4_MODE_OFFBOARD
+    sitl2.commander.armed, sitl2.commander.custom_mode = True, PX4_MODE_OFFBOARD
     sitl2._on_set_actuator_control_target(M.MAVLink_set_actuator_control_target_message(
         0, 0, 1, 1, [0.5, 1.0, 0.0, 0.2, 0, 0, 0, 0]), None, 0.0)
     c = np.array([0.5, 1.0, 0.0, 0.2])
