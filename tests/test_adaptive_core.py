@@ -6,7 +6,6 @@ import numpy as np
 import pytest
 
 from pmrac_mav.config.controller import AdaptiveConfig, ControllerConfig
-from pmrac_mav.config.vehicle import load_vehicle
 from pmrac_mav.controller import Controller
 from pmrac_mav.core import layout as L
 from pmrac_mav.core.adaptive import attitude_predictor, position_predictor, projection, update_theta
@@ -14,12 +13,6 @@ from pmrac_mav.core.allocation import allocate, sherman_morrison_apply, sherman_
 from pmrac_mav.core.step import inner_step, outer_step
 from pmrac_mav.model import effectiveness as eff
 
-VEHICLE = "configs/vehicles/px4_sih_quadx.toml"
-
-
-@pytest.fixture(scope="module")
-def vehicle():
-    return load_vehicle(VEHICLE)
 
 
 def _config(**adaptive):

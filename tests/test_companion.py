@@ -16,7 +16,6 @@ import numpy as np
 import pytest
 
 from pmrac_mav.config.sensors import SensorsConfig
-from pmrac_mav.config.vehicle import load_vehicle
 from pmrac_mav.controller import Controller
 from pmrac_mav.core import layout as L
 from pmrac_mav.link.autopilot import AckResult, CommandKind
@@ -34,11 +33,6 @@ from sitl.mavlink_vehicle import MavlinkVehicle, SitlOptions
 from sitl.plant import Plant
 
 WAIT_S = 120.0  # upper bound on wall time for anything below (slow CI); normally a second or two
-
-
-@pytest.fixture(scope="module")
-def vehicle_cfg():
-    return load_vehicle("configs/vehicles/px4_sih_quadx.toml")
 
 
 @pytest.fixture(scope="module")

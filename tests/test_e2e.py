@@ -26,7 +26,7 @@ from pmrac_mav.runtime.cli import cmd_inject, cmd_profile_play
 from pmrac_mav.link.transport import free_udp_port
 from sitl.mavlink_vehicle import SitlThread, build_sitl
 
-ROOT = Path(__file__).resolve().parents[1]
+from conftest import ROOT
 WAIT_S = 240.0
 HOVER_NED = np.array([0.0, 0.0, -2.0])
 

@@ -3,15 +3,8 @@
 import numpy as np
 import pytest
 
-from pmrac_mav.config.vehicle import load_vehicle
 from pmrac_mav.model import effectiveness as eff
 
-VEHICLE = "configs/vehicles/px4_sih_quadx.toml"
-
-
-@pytest.fixture(scope="module")
-def vehicle():
-    return load_vehicle(VEHICLE)
 
 
 def test_moment_map_matches_hand_written_quad_x(vehicle):

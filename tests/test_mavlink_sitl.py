@@ -15,7 +15,6 @@ import pytest
 
 from pmrac_mav.config.scenario import scenario_from_dict
 from pmrac_mav.config.sensors import SensorsConfig
-from pmrac_mav.config.vehicle import load_vehicle
 from pmrac_mav.link.transport import (
     PX4_MAIN_AUTO, PX4_MAIN_OFFBOARD, PX4_MODE_HOLD, PX4_MODE_LAND, PX4_MODE_OFFBOARD, decode_param_int,
     encode_param_int, mavlink as M, open_mavlink, px4_custom_mode, px4_mode_name, read_messages,
@@ -28,11 +27,6 @@ from sitl.plant import Plant
 
 VEHICLE_FILE = "configs/vehicles/px4_sih_quadx.toml"
 GCS = (255, 190)
-
-
-@pytest.fixture(scope="module")
-def vehicle_cfg():
-    return load_vehicle(VEHICLE_FILE)
 
 
 class Gcs:

@@ -21,7 +21,7 @@ from pmrac_mav.config.vehicle import load_vehicle
 from pmrac_mav.link.transport import free_udp_port
 from sitl.mavlink_vehicle import SitlThread, build_sitl
 
-ROOT = Path(__file__).resolve().parents[1]
+from conftest import ROOT
 WAIT_S = 120.0
 
 

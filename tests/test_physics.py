@@ -3,12 +3,10 @@
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-from pmrac_mav.config.vehicle import load_vehicle
 from sitl.dynamics import (
     CRASH_REASONS, G, P_DFV, P_DTW, P_GROUND_Z, P_J, P_JINV, P_MASS, P_TAU_M, P_TMAX, P_WM,
     PARAM_SIZE, STATE_SIZE, W_IMPACT, X_MOTOR, X_OMEGA, X_POS, X_Q, X_VEL, crash_check, make_state,
@@ -16,13 +14,7 @@ from sitl.dynamics import (
 )
 from sitl.plant import Plant
 
-VEHICLE_FILE = Path(__file__).resolve().parents[1] / "configs" / "vehicles" / "px4_sih_quadx.toml"
 Z3 = np.zeros(3)
-
-
-@pytest.fixture(scope="module")
-def vehicle():
-    return load_vehicle(VEHICLE_FILE)
 
 
 def hover_thrust(v):

@@ -23,7 +23,7 @@ from pmrac_mav.config.scenario import (
     wind_mean_ned,
 )
 
-ROOT = Path(__file__).resolve().parents[1]
+from conftest import ROOT
 SCENARIOS = ROOT / "configs" / "scenarios"
 VEHICLE = ROOT / "configs" / "vehicles" / "px4_sih_quadx.toml"
 BUNDLED = sorted(SCENARIOS.glob("*.toml"))

@@ -3,13 +3,11 @@
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from pmrac_mav.config.sensors import ChannelConfig, SensorsConfig
-from pmrac_mav.config.vehicle import load_vehicle
 from sitl.dynamics import G, make_state
 from sitl.plant import Plant
 from sitl.sensors import (
@@ -17,12 +15,6 @@ from sitl.sensors import (
 )
 from sitl.wind import GUST_CAPACITY, WIND_PRM_SIZE, WindModel, wind_from_speed_dir, wind_step
 
-VEHICLE_FILE = Path(__file__).resolve().parents[1] / "configs" / "vehicles" / "px4_sih_quadx.toml"
-
-
-@pytest.fixture(scope="module")
-def vehicle():
-    return load_vehicle(VEHICLE_FILE)
 
 
 def quat_conj(q):
