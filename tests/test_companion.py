@@ -58,6 +58,7 @@ class BridgeLink:
         self.drop = None          # predicate on companion messages to drop (tests)
         self.closed = False
         self._closed = False
+        self.held: list | None = None  # a list: the companion is "stalled", packets wait for it
 
     def feed(self, packet: bytes) -> None:  # the companion sent something
         for m in self._parser.parse_buffer(bytearray(packet)) or []:
@@ -66,10 +67,19 @@ class BridgeLink:
                 self.inbox.append(m)
 
     def send(self, msg) -> None:
-        self.t.feed(msg.pack(self.mav))
+        self.write(msg.pack(self.mav))
 
     def write(self, raw: bytes) -> None:
-        self.t.feed(raw)
+        if self.held is not None:
+            self.held.append(raw)
+        else:
+            self.t.feed(raw)
+
+    def release(self) -> None:
+        """The stalled companion wakes up and reads everything that queued meanwhile."""
+        held, self.held = self.held or [], None
+        for raw in held:
+            self.t.feed(raw)
 
     def read(self) -> list:
         msgs, self.inbox = self.inbox, []
@@ -82,10 +92,11 @@ class BridgeLink:
 class Rig:
     """SITL (lockstep) + companion in one event loop."""
 
-    def __init__(self, vehicle_cfg, ctrl, tmp_path=None, sitl_params=None, lockstep_timeout_s=5.0, **cfg):
+    def __init__(self, vehicle_cfg, ctrl, tmp_path=None, sitl_params=None, lockstep_timeout_s=5.0, clock=None,
+                 **cfg):
         plant = Plant(vehicle_cfg, seed=5, sensors=SensorsConfig(enabled=False))
         self.sitl = MavlinkVehicle(plant, options=SitlOptions(params=sitl_params or {}),
-                                   clock=LockstepClock(timeout_s=lockstep_timeout_s))
+                                   clock=clock or LockstepClock(timeout_s=lockstep_timeout_s))
         self.tr = MemoryTransport(source_system=1, source_component=191,
                                   tlog=(tmp_path / "run.tlog") if tmp_path else None)
         self.link = BridgeLink(self.tr)
@@ -321,6 +332,34 @@ async def test_autopilot_leaving_offboard_is_noticed_and_logged(vehicle_cfg, war
     await rig.until(lambda: not rig.core.paused, "resumed")
     assert rig.ctrl.S[L.S_FROZEN] == 0.0
     await rig.stop()
+
+
+async def test_companion_stall_in_real_time_does_not_collapse_the_estimates(vehicle_cfg, warm_controller):
+    """A real-time autopilot flies on its own after ~0.1 s without setpoints (PX4-like; SITL
+    SIM_ACT_LOSS_T); the stalled companion then answers a backlog of samples. Without the setpoint-gap
+    freeze this reproduced the field failure: four 0.2 s stalls in a rotor-3 fault + wind hover took
+    lambda_hat_1 from 1.00 to 0.31 and others to their 1.2 bound. Now the estimates hold."""
+    from sitl.clock import RealTimeClock
+
+    rig = Rig(vehicle_cfg, warm_controller, lockstep=False, clock=RealTimeClock(),
+              sitl_params={"SIM_WIND_SPD": 3.0, "SIM_WIND_DIR": 270.0, "SIM_MOT3_EFF": 0.8})
+    await rig.fly_to_hover()
+    lam0 = rig.ctrl.estimates().lambda_hat.copy()
+    lo, hi = lam0.copy(), lam0.copy()
+    for _ in range(4):
+        rig.link.held = []
+        await asyncio.sleep(0.2)         # the companion stalls 0.2 s of wall time
+        rig.link.release()
+        t_end = time.monotonic() + 0.8
+        while time.monotonic() < t_end:
+            lam = rig.ctrl.estimates().lambda_hat
+            lo, hi = np.minimum(lo, lam), np.maximum(hi, lam)
+            await asyncio.sleep(0.01)
+    assert rig.sitl.stats["actuator_stale"] >= 3      # the autopilot really flew without us
+    assert rig.core.counters["setpoint_gaps"] >= 3
+    assert np.all(lam0 - lo < 0.05) and np.all(hi - lam0 < 0.05), (lam0, lo, hi)
+    res = await rig.stop()
+    assert res.flew and not res.safety_hold
 
 
 # --------------------------------------------------------------------------- handshake failures

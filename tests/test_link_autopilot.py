@@ -254,3 +254,28 @@ def test_setpoint_gap_freezes_adaptation_then_recovers():
     assert ctrl.frozen[-1] is False and core.phase is Phase.FLYING
     sample(300_000, 0.004)       # samples missing for 0.3 s of autopilot time (lost datagrams)
     assert ctrl.frozen[-1] is True and core.counters["setpoint_gaps"] == 2
+
+
+def test_run_ends_with_link_lost_when_the_autopilot_disappears():
+    """--duration counts autopilot time: without the heartbeat check a vanished autopilot hung the run."""
+    from pmrac_mav.runtime.companion import Companion
+
+    async def go():
+        ap, comp_end = T.memory_pair()
+        await ap.open()
+        core = CompanionCore(_Ctrl(), RuntimeConfig(duration_s=100.0, heartbeat_timeout_s=0.5,
+                                                    attitude_timeout_s=0.2), say=lambda s: None)
+        comp = Companion(comp_end, core)
+        task = asyncio.create_task(comp.run())
+        t0 = time.monotonic()
+        for k in range(25):  # 0.25 s of an autopilot, then silence
+            ap.send_nowait(PX4_HB)
+            ap.send_nowait(M.MAVLink_attitude_quaternion_message(1000 + 10 * k, 1, 0, 0, 0, 0, 0, 0, [0] * 4))
+            await asyncio.sleep(0.01)
+        with pytest.raises(LinkLost, match="heartbeat lost"):
+            await asyncio.wait_for(task, 30)
+        assert time.monotonic() - t0 < 10
+        assert core.phase is Phase.DONE
+        await ap.close()
+
+    asyncio.run(go())
