@@ -33,13 +33,15 @@ class CliError(Exception):
 
 # ----------------------------------------------------------------- helpers
 def _load(scenario_path: str, controller_path: str | None, parametrisation: str | None,
-          seed: int | None = None):
+          seed: int | None = None, duration_s: float | None = None):
     from dataclasses import replace
 
     from .config.controller import load_controller_config
     from .config.scenario import load_scenario
 
     sc = load_scenario(scenario_path)
+    if duration_s is not None and not (math.isfinite(duration_s) and duration_s > 0):
+        raise CliError(f"duration must be > 0 s, got {duration_s!r}")
     if seed is not None:
         if seed < 0:
             raise CliError(f"--seed must be >= 0, got {seed}")
@@ -81,8 +83,23 @@ def _summary(j: dict) -> str:
     return "\n".join(f"{k:<{w}}  {v}" for k, v in rows)
 
 
-def _event_times(sc) -> list[float]:
-    return sorted({e.t_s for e in sc.events})
+def _event_marks(sc) -> list[tuple[float, str]]:
+    from .sim.plot import event_marks
+
+    return event_marks(sc.events)
+
+
+def _figure_meta(sc) -> dict:
+    """Log metadata the figures use later (`plot LOG`): thrust limit, drag, payload timeline."""
+    v = sc.vehicle
+    payload = " ".join(f"{e.t_s:g}:{e.mass_kg:g}" for e in sc.events if e.type == "payload")
+    meta = {"thrust_max_n": f"{v.thrust_max_n:g}",
+            "drag_lin_n_s_m": " ".join(f"{d:g}" for d in v.drag_lin_n_s_m),
+            "pmrac_mav_version": __version__,
+            "events": json.dumps([[t, text] for t, text in _event_marks(sc)], ensure_ascii=False)}
+    if payload:
+        meta["payload_kg"] = payload
+    return meta
 
 
 def _progress(args):
@@ -136,16 +153,17 @@ def cmd_sim(args) -> int:
     from .sim.runner import result_json, simulate
 
     _check_output_paths(args.log, args.plot)
-    sc, cfg = _load(args.scenario, args.config, args.parametrisation, args.seed)
+    sc, cfg = _load(args.scenario, args.config, args.parametrisation, args.seed, args.duration)
     say = _progress(args)
     warm_kernels(sc, cfg, args.controller, say)
     res = simulate(sc, args.controller, cfg, duration_s=args.duration)
     j = result_json(res)
+    res.log.meta.update(_figure_meta(sc))
     if args.log:
         p = res.log.save(args.log)
         j["log"] = str(p)
     if args.plot:
-        j["plots"] = [str(p) for p in plot_flight(res.log, args.plot, _event_times(sc))]
+        j["plots"] = [str(p) for p in plot_flight(res.log, args.plot, _event_marks(sc))]
     if args.json:
         print(json.dumps(j))
     else:
@@ -164,7 +182,7 @@ def compare(scenario_path, adaptive=DEFAULT_ADAPTIVE, controller_path=None, para
     """
     from .sim.runner import result_json, simulate
 
-    sc, cfg = _load(scenario_path, controller_path, parametrisation, seed)
+    sc, cfg = _load(scenario_path, controller_path, parametrisation, seed, duration_s)
     say = say or (lambda text: None)
     warm_kernels(sc, cfg, "hierarchical", say)
     results = {}
@@ -243,7 +261,9 @@ def cmd_compare(args) -> int:
         print(f"scenario {sc.name}: {sc.description}".rstrip(": "))
         print(compare_table(out))
     if args.plot:
-        files = plot_compare({a: r.log for a, r in results.items()}, args.plot, _event_times(sc), sc.name)
+        for r in results.values():
+            r.log.meta.update(_figure_meta(sc))
+        files = plot_compare({a: r.log for a, r in results.items()}, args.plot, _event_marks(sc), sc.name)
         if not args.json:
             print("plots: " + ", ".join(str(f) for f in files))
     return EXIT_OK
@@ -260,9 +280,15 @@ def cmd_plot(args) -> int:
         log = FlightLog.load(path)
     except (ValueError, KeyError, OSError) as exc:
         raise CliError(f"{path}: not a pmrac-mav flight log ({exc})") from None
-    missing = [c for c in ("t_s", "pos_n", "ref_n") if c not in log.columns]
+    missing = [c for c in ("t_s", "pos_n", "pos_e", "pos_d") if c not in log.columns]
     if missing:
         raise CliError(f"{path}: not a pmrac-mav flight log (missing columns {', '.join(missing)})")
+    if args.vehicle:
+        from .config.vehicle import load_vehicle
+
+        v = load_vehicle(args.vehicle)
+        log.meta["thrust_max_n"] = f"{v.thrust_max_n:g}"
+        log.meta["drag_lin_n_s_m"] = " ".join(f"{d:g}" for d in v.drag_lin_n_s_m)
     _check_output_paths(plot_dir=args.out)
     for f in plot_flight(log, args.out):
         print(f)
@@ -309,8 +335,11 @@ def build_parser() -> argparse.ArgumentParser:
     c.set_defaults(func=cmd_compare)
 
     pl = sub.add_parser("plot", help="figures from a flight log")
-    pl.add_argument("log", help="flight log written by 'sim --log' (.csv or .npz)")
+    pl.add_argument("log", help="flight log: 'sim --log' (.csv, .npz, .ulg), the companion's --log, "
+                    "or the SITL's truth log")
     pl.add_argument("-o", "--out", required=True, metavar="DIR", help="output directory")
+    pl.add_argument("--vehicle", metavar="NAME|FILE", help="vehicle for thrust limits and the true disturbance "
+                    "when the log does not record them (e.g. px4_sih_quadx for a companion or truth log)")
     pl.set_defaults(func=cmd_plot)
 
     try:

@@ -129,7 +129,7 @@ class FlightLog:
             np.savez_compressed(path, data=self.data, columns=np.array(self.columns),
                                 meta=json.dumps(self.meta))
         else:
-            with path.open("w") as fh:
+            with path.open("w", encoding="utf-8") as fh:
                 for k, v in self.meta.items():
                     fh.write(f"# {k}: {v}\n")
                 fh.write(",".join(self.columns) + "\n")
@@ -191,12 +191,20 @@ class FlightLog:
             with np.load(path, allow_pickle=False) as z:
                 return cls(z["data"], json.loads(str(z["meta"])), [str(c) for c in z["columns"]])
         meta = {}
-        with path.open() as fh:
+        with path.open(encoding="utf-8") as fh:
             line = fh.readline()
             while line.startswith("#"):
                 k, _, v = line[1:].partition(":")
                 meta[k.strip()] = v.strip()
                 line = fh.readline()
             columns = [COLUMN_ALIASES.get(c, c) for c in line.strip().split(",")]
-            data = np.loadtxt(fh, delimiter=",", ndmin=2)
+            body = fh.read()
+        try:
+            data = np.loadtxt(body.splitlines(), delimiter=",", ndmin=2)
+        except ValueError:  # a text column (e.g. the truth log's flight mode): NaN there
+            data = np.atleast_2d(np.genfromtxt(body.splitlines(), delimiter=",", dtype=float))
+            if data.size == 0:
+                data = np.zeros((0, len(columns)))
+        if data.shape[1] != len(columns):
+            raise ValueError(f"{data.shape[1]} values per row but {len(columns)} column names")
         return cls(data, meta, columns)
