@@ -236,10 +236,11 @@ class Commander:
         self.set_mode(PX4_MODE_TAKEOFF, "NAV_TAKEOFF")
         return M.MAV_RESULT_ACCEPTED
 
-    def terminate(self, value):
-        if not finite(value):
+    def terminate(self, value: int):
+        """DO_FLIGHTTERMINATION: 1 stops the motors at once (disarmed), 0 does nothing."""
+        if value not in (0, 1):
             return M.MAV_RESULT_DENIED
-        if value < 0.5:
+        if value == 0:
             return M.MAV_RESULT_ACCEPTED
         self.armed = False
         self.core.set_motor_cmd(np.zeros(4))

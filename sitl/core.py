@@ -38,7 +38,7 @@ from pmrac_mav.model.wind import horizontal_wind
 from .commander import AUTO_RATE_HZ, Commander
 from .params import PARAM_SPECS, Params
 from .plant import advance
-from .streams import SENSORS
+from .streams import PREARM_CHECK, SENSORS, euler
 from .timeline import TimelinePlayer
 from .truth_log import TruthLog
 from .wind import wind_from_speed_dir
@@ -144,8 +144,33 @@ class VehicleCore:
         emitted after the first arming (see :meth:`timeline_origin_s`)."""
         self._meas_step = -1
         self._meas_cache: tuple = ([], [])
+        x0 = plant.truth()
+        self._boot_pose = (x0.pos_ned_m.copy(), euler(x0.q_wxyz)[2])
+        self._events = events
         self.apply_efficiency()
         self.apply_wind()
+
+    def reboot(self) -> None:
+        """MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN on a disarmed vehicle: back to boot (plant at its start
+        pose at rest, t = 0, crash and injected failures cleared, commander in HOLD, the scenario
+        timeline from its start). Parameters keep their values (PX4 keeps them across a reboot);
+        the truth log goes on with t_s restarting at 0, as the autopilot's boot time does."""
+        pos, yaw = self._boot_pose
+        self.plant.reset(pos, yaw)
+        self.motor_cmd[:] = 0.0
+        self.thrust_cmd[:] = 0.0
+        self.motor_off[:] = False
+        auto_steps = self.commander.auto_steps
+        self.commander = Commander(self)
+        self.commander.auto_steps = auto_steps
+        self.timeline = TimelinePlayer(self._events, self.vehicle)
+        self.timeline_zero = 0.0 if self.opt.timeline_start == "boot" else None
+        self.timeline_start = self.timeline_zero
+        self._log_next_step = 0
+        self._meas_step = -1
+        self.apply_efficiency()
+        self.apply_wind()
+        self.stats["reboots"] += 1
 
     def _steps(self, rate_hz: float) -> int:
         return max(1, int(round(1.0 / (rate_hz * self.dt_s))))
@@ -182,8 +207,10 @@ class VehicleCore:
         return c.landed_state
 
     def health(self) -> int:
-        """SYS_STATUS health bits: all sensors and controllers healthy unless crashed."""
-        return 0 if self.plant.crashed else SENSORS
+        """SYS_STATUS health bits: sensors and controllers healthy and the pre-arm check passed
+        (what MAVSDK's ``is_armable`` and QGroundControl's "Ready" read), unless crashed (then the
+        pre-arm check fails: arming is refused with a STATUSTEXT saying why)."""
+        return SENSORS & ~PREARM_CHECK if self.plant.crashed else SENSORS
 
     # ------------------------------------------------------------------ inputs
     def note_setpoint(self, t: float) -> None:

@@ -30,6 +30,10 @@ class Link:
     def fd(self) -> int:
         return connection_fd(self.conn)
 
+    @property
+    def mav_for_signing(self):
+        return self.conn.mav
+
     def send(self, msg) -> None:
         if not self.closed:
             self.conn.write(self.codec.pack(msg))
@@ -70,6 +74,7 @@ class MemoryLink:
     def __init__(self, system_id: int = 1, component_id: int = AUTOPILOT_COMPONENT_ID):
         self.url = "memory"
         self.mav = mavlink.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
+        self.mav.robust_parsing = True
         self._parser = mavlink.MAVLink(None)
         self._parser.robust_parsing = True
         self._peers: dict[tuple[int, int], object] = {}
@@ -90,13 +95,24 @@ class MemoryLink:
         self.outbox.extend(m for m in (self._parser.parse_buffer(bytearray(raw)) or [])
                            if m.get_type() != "BAD_DATA")
 
-    def deliver(self, msg, system_id: int = 255, component_id: int = 190) -> None:
-        """Queue ``msg`` as sent by ``(system_id, component_id)``."""
+    @property
+    def mav_for_signing(self):
+        return self.mav   # signs what the vehicle sends and checks what is delivered
+
+    def peer(self, system_id: int = 255, component_id: int = 190):
+        """The pymavlink packer of a peer (a test may enable signing on it)."""
         mav = self._peers.get((system_id, component_id))
         if mav is None:
             mav = self._peers[(system_id, component_id)] = mavlink.MAVLink(None, system_id, component_id)
-        parser = mavlink.MAVLink(None)
-        self.inbox.extend(parser.parse_buffer(bytearray(msg.pack(mav))) or [])
+        return mav
+
+    def deliver(self, msg, system_id: int = 255, component_id: int = 190) -> None:
+        """Queue ``msg`` as sent by ``(system_id, component_id)``."""
+        self.deliver_raw(msg.pack(self.peer(system_id, component_id)))
+
+    def deliver_raw(self, raw: bytes) -> None:
+        """Queue whatever valid frames ``raw`` holds, as the vehicle's parser sees them."""
+        self.inbox.extend(m for m in (self.mav.parse_buffer(bytearray(raw)) or []) if m.get_type() != "BAD_DATA")
 
     def read(self) -> list:
         msgs = list(self.inbox)
@@ -105,3 +121,94 @@ class MemoryLink:
 
     def close(self) -> None:
         self.closed = True
+
+
+# --------------------------------------------------------------------------- signing
+UNSIGNED_ALLOWED = ("HEARTBEAT", "RADIO_STATUS")
+"""Accepted unsigned while signing is on, as PX4 (``mavlink_sign_control.cpp``: link discovery and
+radios that cannot sign); nothing the SITL acts on."""
+
+
+class SignControl:
+    """MAVLink 2 signing of every link of one vehicle, with PX4's ``SETUP_SIGNING`` semantics.
+
+    Signing is on while a key is set (PX4 main: a stored key enables it; there
+    is no separate switch). With a key every outgoing frame is signed; an
+    incoming frame must carry a good signature and a fresh timestamp (else it
+    is dropped and counted, :meth:`counts`), except :data:`UNSIGNED_ALLOWED`.
+    The replay windows are shared by all links, as PX4 shares them between its
+    instances, so a frame captured on one link cannot be replayed on another.
+
+    ``SETUP_SIGNING`` (:meth:`setup`): without a key, a non-blank key is taken
+    (trust on first use, as PX4); with a key the message itself had to pass the
+    signature check (an unsigned one never reaches the handler), and then a new
+    key replaces the old one and a blank key (all zero, timestamp 0) turns
+    signing off. The key lives in memory only (PX4 keeps it on the SD card).
+    """
+
+    def __init__(self, key: bytes | None = None):
+        from pmrac_mav.link.signing import KEY_LEN, SigningError
+
+        if key is not None and len(bytes(key)) != KEY_LEN:
+            raise SigningError(f"a signing key has {KEY_LEN} bytes, got {len(bytes(key))}")
+        self.key = bytes(key) if key is not None else None
+        self.initial_timestamp: int | None = None
+        self._links: list = []
+        self._streams: dict = {}
+        self._retired = collections.Counter()   # counts of links whose signing was replaced
+
+    @property
+    def active(self) -> bool:
+        return self.key is not None
+
+    def attach(self, link) -> None:
+        self._links.append(link)
+        if self.active:
+            self._enable(link)
+
+    def _enable(self, link) -> None:
+        from pmrac_mav.link.signing import enable_signing
+
+        mav = link.mav_for_signing
+        enable_signing(mav, self.key, link_id=self._links.index(link) & 0xFF, allow_unsigned=UNSIGNED_ALLOWED,
+                       initial_timestamp=self.initial_timestamp)
+        mav.signing.stream_timestamps = self._streams
+
+    def _retire(self, link) -> None:
+        from pmrac_mav.link.signing import disable_signing, signing_stats
+
+        stats = signing_stats(link.mav_for_signing)
+        if stats is not None:
+            self._retired.update(stats.as_dict())
+            disable_signing(link.mav_for_signing)
+
+    def setup(self, secret_key, initial_timestamp: int) -> str:
+        """Handle a SETUP_SIGNING addressed to this vehicle; returns what happened (for STATUSTEXT)."""
+        key = bytes(secret_key)
+        blank = initial_timestamp == 0 and not any(key)
+        if blank:
+            if not self.active:
+                return "signing stays off (blank key)"
+            for link in self._links:
+                self._retire(link)
+            self.key = None
+            return "signing off (blank key)"
+        for link in self._links:
+            self._retire(link)
+        self.key, self.initial_timestamp = key, int(initial_timestamp)
+        self._streams = {}
+        for link in self._links:
+            self._enable(link)
+        return "signing key set (SETUP_SIGNING)"
+
+    def counts(self) -> dict:
+        """Signing counters summed over the links (unsigned_dropped, bad_signature, replayed, accepted,
+        unsigned_allowed)."""
+        from pmrac_mav.link.signing import signing_stats
+
+        total = collections.Counter(self._retired)
+        for link in self._links:
+            stats = signing_stats(link.mav_for_signing)
+            if stats is not None:
+                total.update(stats.as_dict())
+        return dict(total)

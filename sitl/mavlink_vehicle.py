@@ -23,7 +23,12 @@ What it does, as PX4 does it:
   Supported: ``REQUEST_MESSAGE`` (512), ``SET_MESSAGE_INTERVAL`` (511),
   ``GET_MESSAGE_INTERVAL`` (510), ARM/DISARM (400), ``DO_SET_MODE`` (176),
   ``INJECT_FAILURE`` (420), ``NAV_LAND`` (21), ``NAV_TAKEOFF`` (22),
-  ``DO_FLIGHTTERMINATION`` (185), ``REQUEST_AUTOPILOT_CAPABILITIES`` (520).
+  ``DO_FLIGHTTERMINATION`` (185), ``REQUEST_AUTOPILOT_CAPABILITIES`` (520),
+  ``PREFLIGHT_REBOOT_SHUTDOWN`` (246: reboot when disarmed, back to boot state).
+  Reserved parameters must be 0 or NaN.
+- MAVLink 2 signing (``signing_key``; :class:`sitl.links.SignControl`): with a
+  key, unsigned, wrongly signed and replayed frames are dropped and counted;
+  ``SETUP_SIGNING`` handled as PX4 does.
 - Parameter protocol (:mod:`sitl.params`), telemetry streams on the simulated
   clock (:mod:`sitl.streams`), rates settable with ``SET_MESSAGE_INTERVAL``.
 - Offboard: ``SET_ACTUATOR_CONTROL_TARGET`` (``controls[0..3]`` = motors
@@ -58,7 +63,7 @@ from pmrac_mav.link.transport import mavlink, px4_mode_name
 from .clock import LockstepClock, RealTimeClock
 from .commander import as_int, finite
 from .core import SitlOptions, VehicleCore
-from .links import Link, MemoryLink  # noqa: F401  (part of this module's interface)
+from .links import Link, MemoryLink, SignControl  # noqa: F401  (MemoryLink: part of this module's interface)
 from .params import PARAM_SPECS, ParamProtocol  # noqa: F401  (PARAM_SPECS: part of this module's interface)
 from .streams import DEFAULT_RATES_HZ, ID_TO_STREAM, Streams  # noqa: F401
 
@@ -99,6 +104,7 @@ _COMMANDS = {  # MAV_CMD -> handler method (looked up on the instance)
     M.MAV_CMD_NAV_TAKEOFF: "_cmd_takeoff",
     M.MAV_CMD_DO_FLIGHTTERMINATION: "_cmd_terminate",
     M.MAV_CMD_INJECT_FAILURE: "_cmd_inject_failure",
+    M.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN: "_cmd_reboot",
 }
 
 
@@ -111,17 +117,18 @@ class MavlinkVehicle:
     ``core`` is the face-independent vehicle, ``commander`` its mode logic.
     """
 
-    def __init__(self, plant, *, options: SitlOptions | None = None, clock=None, events=(), log=None):
+    def __init__(self, plant, *, options: SitlOptions | None = None, clock=None, events=(), log=None,
+                 signing_key: bytes | None = None):
         self.opt = options or SitlOptions()
         self.stats = collections.Counter()
         self.core = VehicleCore(plant, options=self.opt, events=events, log=log, stats=self.stats)
-        self.commander = self.core.commander
         self.plant = plant
         self.vehicle = plant.vehicle
         self.params = self.core.params
         self.log = self.core.log
         self.clock = clock or RealTimeClock()
         self.links: list = []
+        self.signing = SignControl(signing_key)   # MAVLink 2 signing of every link (off without a key)
         self.faces: list = []     # other faces on the same core (e.g. DDS): see add_face
         self.streams = Streams(plant.dt_s, self.opt.rates_hz)
         self.param_protocol = ParamProtocol(self.params, for_me=self._for_me, send_all=self._send_all,
@@ -143,6 +150,10 @@ class MavlinkVehicle:
         self._stop_requested = threading.Event()
 
     # ------------------------------------------------------------------ state (read-only views)
+    @property
+    def commander(self):
+        return self.core.commander
+
     @property
     def t_s(self) -> float:
         return self.plant.t_s
@@ -204,6 +215,7 @@ class MavlinkVehicle:
 
     def add_link(self, link) -> None:
         self.links.append(link)
+        self.signing.attach(link)
 
     def add_face(self, face) -> None:
         """Another face on this vehicle's core, served by the same loop: ``face.fds()`` (file
@@ -355,7 +367,13 @@ class MavlinkVehicle:
         self.stats["rx_" + kind] += 1
         handler = getattr(self, "_on_" + kind.lower(), None)
         if handler is not None:
-            handler(msg, link, wall)
+            try:
+                handler(msg, link, wall)
+            except (ValueError, TypeError, OverflowError, ArithmeticError, IndexError, KeyError) as exc:
+                # a field no handler check foresaw: drop the message, count it, never end the loop
+                self.stats["rx_rejected_malformed"] += 1
+                if self.stats["rx_rejected_malformed"] <= 3:
+                    self.log(f"dropped a malformed {kind} ({type(exc).__name__}: {exc})")
         elif kind in FORWARDED and msg.get_srcSystem() == self.opt.system_id:
             raw = msg.get_msgbuf()
             for other in self.links:
@@ -411,6 +429,12 @@ class MavlinkVehicle:
             link.send(M.MAVLink_mission_ack_message(msg.get_srcSystem(), msg.get_srcComponent(), result,
                                                     msg.mission_type))
 
+    def _on_setup_signing(self, msg, link, wall) -> None:
+        if not self._for_me(msg):
+            return
+        self.stats["setup_signing"] += 1
+        self.core.status(M.MAV_SEVERITY_NOTICE, self.signing.setup(msg.secret_key, msg.initial_timestamp))
+
     def _on_timesync(self, msg, link, wall) -> None:
         if msg.tc1 == 0:
             link.send(M.MAVLink_timesync_message(int(self.plant.t_s * 1e9), msg.ts1))
@@ -418,13 +442,14 @@ class MavlinkVehicle:
     # ------------------------------------------------------------------ commands
     def _on_command_long(self, msg, link, wall) -> None:
         self._command(msg, link, msg.command, (msg.param1, msg.param2, msg.param3, msg.param4,
-                                               msg.param5, msg.param6, msg.param7))
+                                               msg.param5, msg.param6, msg.param7), wall)
 
     def _on_command_int(self, msg, link, wall) -> None:
+        # x, y: latitude and longitude in degE7 -> degrees, as COMMAND_LONG carries them
         self._command(msg, link, msg.command, (msg.param1, msg.param2, msg.param3, msg.param4,
-                                               float(msg.x), float(msg.y), msg.z))
+                                               msg.x * 1e-7, msg.y * 1e-7, msg.z), wall)
 
-    def _command(self, msg, link, cmd: int, p) -> None:
+    def _command(self, msg, link, cmd: int, p, wall: float) -> None:
         if not self._for_me(msg):
             return
         self.stats[f"cmd_{cmd}"] += 1
@@ -439,7 +464,10 @@ class MavlinkVehicle:
             self.stats["cmd_not_accepted"] += 1
         link.send(M.MAVLink_command_ack_message(cmd, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent()))
         for out in after:
-            link.send(out)
+            if callable(out):
+                out(wall)   # an action that follows the ACK (reboot)
+            else:
+                link.send(out)
 
     # each returns (MAV_RESULT, messages to send after the ACK); fields are finite or NaN here
     def _cmd_request_message(self, p):
@@ -478,19 +506,58 @@ class MavlinkVehicle:
         return M.MAV_RESULT_ACCEPTED, [M.MAVLink_message_interval_message(msg_id, self.streams.interval_us(name))]
 
     def _cmd_arm_disarm(self, p):
+        if not _reserved(p, 2, 3, 4, 5, 6):
+            return M.MAV_RESULT_DENIED, []
         return self.commander.arm_disarm(p[0], p[1]), []
 
     def _cmd_do_set_mode(self, p):
+        if not _reserved(p, 3, 4, 5, 6):
+            return M.MAV_RESULT_DENIED, []
         return self.commander.set_mode_command(p[0], p[1], p[2]), []
 
     def _cmd_land(self, p):
+        if not (_reserved(p, 0, 1, 2) and _position_ok(p)):
+            return M.MAV_RESULT_DENIED, []
         return self.commander.land(), []
 
     def _cmd_takeoff(self, p):
+        if not (_reserved(p, 1, 2) and _optional_in(p[0], -90.0, 90.0) and _position_ok(p)):
+            return M.MAV_RESULT_DENIED, []
         return self.commander.takeoff(), []
 
     def _cmd_terminate(self, p):
-        return self.commander.terminate(p[0]), []
+        value = as_int(p[0], 0, 1)
+        if value is None or not _reserved(p, 1, 2, 3, 4, 5, 6):
+            return M.MAV_RESULT_DENIED, []
+        return self.commander.terminate(value), []
+
+    def _cmd_reboot(self, p):
+        action = as_int(p[0], 0, 3)
+        if action is None or not _reserved(p, 1, 2, 3, 4, 5, 6):
+            return M.MAV_RESULT_DENIED, []
+        if action == 0:
+            return M.MAV_RESULT_ACCEPTED, []
+        if action != 1:
+            return M.MAV_RESULT_UNSUPPORTED, []   # shutdown, bootloader: nothing to do in a simulator
+        if self.commander.armed:
+            self.core.status(M.MAV_SEVERITY_WARNING, "reboot denied: armed")
+            return M.MAV_RESULT_DENIED, []
+        if self.clock.lockstep:
+            self.core.status(M.MAV_SEVERITY_WARNING, "reboot denied: not in lockstep (restart the SITL)")
+            return M.MAV_RESULT_DENIED, []
+        return M.MAV_RESULT_ACCEPTED, [self._reboot]
+
+    def _reboot(self, wall: float) -> None:
+        """Back to boot (:meth:`sitl.core.VehicleCore.reboot`), the streams and the clock from t = 0."""
+        self.core.reboot()
+        for st in self.streams.ordered:
+            st.next_step = 0
+        self.streams._next = None
+        self.clock.start(wall, 0.0)
+        self._awaited_us = None
+        self.answered = False
+        self._boundary_done = False
+        self.core.status(M.MAV_SEVERITY_NOTICE, "rebooted")
 
     def _cmd_inject_failure(self, p):
         if not self.params["SYS_FAILURE_EN"]:
@@ -507,10 +574,27 @@ class MavlinkVehicle:
         return M.MAV_RESULT_ACCEPTED, []
 
 
+def _reserved(p, *indices) -> bool:
+    """Reserved command parameters are 0 or NaN (anything else: a malformed command)."""
+    return all(p[i] == 0.0 or p[i] != p[i] for i in indices)
+
+
+def _optional_in(v, lo: float, hi: float) -> bool:
+    """NaN ("use the default") or a value in [lo, hi]."""
+    return v != v or lo <= v <= hi
+
+
+def _position_ok(p) -> bool:
+    """Yaw (param 4, deg), latitude, longitude (5, 6, deg) and altitude (7, m) of a NAV command:
+    NaN (current) or in range."""
+    return (_optional_in(p[3], -360.0, 360.0) and _optional_in(p[4], -90.0, 90.0)
+            and _optional_in(p[5], -180.0, 180.0) and _optional_in(p[6], -1000.0, 100000.0))
+
+
 # --------------------------------------------------------------------------- factory
 def build_sitl(*, scenario=None, vehicle=None, seed: int | None = None, lockstep: bool = False,
                lockstep_timeout_s: float | None = None, options: SitlOptions | None = None,
-               sensors=None, log=None) -> MavlinkVehicle:
+               sensors=None, log=None, signing_key: bytes | None = None) -> MavlinkVehicle:
     """A vehicle ready to :meth:`~MavlinkVehicle.open`: from a scenario (vehicle, sensors, seed,
     physics rate, timeline, initial horizontal position and heading) or a bare vehicle config.
 
@@ -541,7 +625,7 @@ def build_sitl(*, scenario=None, vehicle=None, seed: int | None = None, lockstep
         plant = Plant(vehicle, sensors=sensors, seed=0 if seed is None else seed)
     clock = (LockstepClock(lockstep_timeout_s or DEFAULT_LOCKSTEP_TIMEOUT_S) if lockstep
              else RealTimeClock())
-    return MavlinkVehicle(plant, options=opt, clock=clock, events=events, log=log)
+    return MavlinkVehicle(plant, options=opt, clock=clock, events=events, log=log, signing_key=signing_key)
 
 
 def warm_up_plant(vehicle) -> None:

@@ -37,8 +37,14 @@ SENSORS = (M.MAV_SYS_STATUS_SENSOR_3D_GYRO | M.MAV_SYS_STATUS_SENSOR_3D_ACCEL | 
            | M.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE | M.MAV_SYS_STATUS_SENSOR_GPS
            | M.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL | M.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION
            | M.MAV_SYS_STATUS_SENSOR_YAW_POSITION | M.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL
-           | M.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL | M.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS)
-"""SYS_STATUS sensor bits: present, enabled and (unless the vehicle crashed) healthy."""
+           | M.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL | M.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
+           | M.MAV_SYS_STATUS_AHRS | M.MAV_SYS_STATUS_SENSOR_BATTERY | M.MAV_SYS_STATUS_PREARM_CHECK)
+"""SYS_STATUS sensor bits: present, enabled and (the pre-arm check not after a crash) healthy."""
+PREARM_CHECK = M.MAV_SYS_STATUS_PREARM_CHECK
+
+BATTERY_CELLS = 4
+BATTERY_CELL_V = 4.05
+"""The simulated battery: a 4S pack that neither drains nor sags (16.2 V, 100 %)."""
 
 
 def euler(q) -> tuple[float, float, float]:
@@ -103,7 +109,25 @@ def _extended_sys_state(s):
 
 def _sys_status(s):
     health = s.health()
-    return (SENSORS, SENSORS, health, 100, 16200, -1, 100, 0, 0, 0, 0, 0, 0, 0, 0, 0)
+    mv = int(round(BATTERY_CELLS * BATTERY_CELL_V * 1000))
+    return (SENSORS, SENSORS, health, 100, mv, -1, 100, 0, 0, 0, 0, 0, 0, 0, 0, 0)
+
+
+def _gps_raw_int(s):
+    """A 3D fix at the true position (12 satellites, 0.5 m / 0.8 m accuracy)."""
+    m, _ = s.sample()
+    lat, lon, alt = geodetic(m[0:3])
+    speed = math.hypot(m[3], m[4])
+    cog = int(round(math.degrees(math.atan2(m[4], m[3])) % 360.0 * 100)) % 36000 if speed > 0.1 else 65535
+    return (_us(s.t_s), M.GPS_FIX_TYPE_3D_FIX, int(round(lat * 1e7)), int(round(lon * 1e7)),
+            int(round(alt * 1000)), 50, 80, int(round(speed * 100)), cog, 12, int(round(alt * 1000)),
+            500, 800, 100, 0, 0)
+
+
+def _battery_status(s):
+    cells = [int(round(BATTERY_CELL_V * 1000))] * BATTERY_CELLS + [65535] * (10 - BATTERY_CELLS)
+    return (0, M.MAV_BATTERY_FUNCTION_ALL, M.MAV_BATTERY_TYPE_LIPO, 2500, *cells, -1, -1, -1, 100, 0,
+            M.MAV_BATTERY_CHARGE_STATE_OK, 0, 0, 0, 0, 0, 0)
 
 
 def _home_position(s):
@@ -133,6 +157,8 @@ STREAMS: dict[str, StreamDef] = {
     "EXTENDED_SYS_STATE": StreamDef(5.0, _extended_sys_state),
     "SYS_STATUS": StreamDef(2.0, _sys_status),
     "HOME_POSITION": StreamDef(0.5, _home_position),
+    "GPS_RAW_INT": StreamDef(1.0, _gps_raw_int),
+    "BATTERY_STATUS": StreamDef(0.5, _battery_status),
     "SYSTEM_TIME": StreamDef(1.0, _system_time),
 }
 """Every stream the SITL sends, with PX4-like default rates."""
@@ -140,7 +166,8 @@ STREAMS: dict[str, StreamDef] = {
 DEFAULT_RATES_HZ = {name: d.rate_hz for name, d in STREAMS.items()}
 """Default stream rates (Hz, simulated time); SET_MESSAGE_INTERVAL changes them."""
 
-STREAM_ORDER = ("SYSTEM_TIME", "SYS_STATUS", "EXTENDED_SYS_STATE", "HOME_POSITION", "GLOBAL_POSITION_INT",
+STREAM_ORDER = ("SYSTEM_TIME", "SYS_STATUS", "BATTERY_STATUS", "EXTENDED_SYS_STATE", "HOME_POSITION",
+                "GPS_RAW_INT", "GLOBAL_POSITION_INT",
                 "LOCAL_POSITION_NED", "HIGHRES_IMU", "ACTUATOR_OUTPUT_STATUS", "ATTITUDE",
                 "ATTITUDE_QUATERNION")
 """Emission order within one instant: position before attitude, ATTITUDE_QUATERNION (the

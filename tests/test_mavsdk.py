@@ -75,6 +75,13 @@ async def test_mavsdk_connects_reads_telemetry_arms_and_injects_a_motor_failure(
         assert q.w == pytest.approx(1.0, abs=1e-3)
         assert await first(tel.subscribe_armed()) is False
         assert await first(tel.subscribe_flight_mode()) == FlightMode.HOLD
+        # ready to fly as a ground station sees it: SYS_STATUS health bits, GPS fix, battery
+        health = await first(tel.subscribe_health(), lambda h: h.is_armable)
+        assert health.is_global_position_ok and health.is_local_position_ok and health.is_home_position_ok
+        gps = await first(tel.subscribe_gps_info())
+        assert gps.num_satellites >= 6 and gps.fix_type.name == "FIX_3D"
+        bat = await first(tel.subscribe_battery(), lambda b: math.isfinite(b.voltage_v) and b.voltage_v > 0)
+        assert bat.voltage_v == pytest.approx(16.2, abs=0.01) and bat.remaining_percent == pytest.approx(100.0)
 
         await within(ActionAsync(vehicle).arm())
         assert await first(tel.subscribe_armed(), lambda a: a) is True
