@@ -16,11 +16,12 @@ from __future__ import annotations
 import json
 import os
 import platform
+import sys
 import time
 
 import numpy as np
 
-DEFAULT_SCENARIO = "configs/scenarios/thesis_rotor3_wind.toml"
+DEFAULT_SCENARIO = "thesis_rotor3_wind"
 DEFAULT_CALLS = 20000
 DEFAULT_REPS = 5
 ROTORPY_SIM_S = 5.0
@@ -47,9 +48,7 @@ def _stats(samples_ns) -> dict:
 def _vehicle():
     from .config.vehicle import load_vehicle
 
-    here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    path = os.path.join(here, "configs", "vehicles", "px4_sih_quadx.toml")
-    return load_vehicle(path)
+    return load_vehicle()  # the bundled default vehicle
 
 
 def bench_controller(calls: int = DEFAULT_CALLS) -> dict:
@@ -144,9 +143,7 @@ def bench_startup(reps: int = 3) -> dict:
     import subprocess
     import sys
 
-    here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    scenario = os.path.join(here, "configs", "scenarios", "hover.toml")
-    cmd = [sys.executable, "-m", "pmrac_mav.cli", "sim", scenario, "--duration", "0.1", "--json"]
+    cmd = [sys.executable, "-m", "pmrac_mav.cli", "sim", "hover", "--duration", "0.1", "--json", "-q"]
     subprocess.run(cmd, check=True, capture_output=True, timeout=600)  # make sure the cache is warm
     walls = []
     for _ in range(reps):
@@ -184,21 +181,39 @@ def bench_mavlink(scenario: str = DEFAULT_SCENARIO) -> dict | None:
 
 
 def run_bench(reps: int = DEFAULT_REPS, calls: int = DEFAULT_CALLS, scenario: str = DEFAULT_SCENARIO,
-              mavlink: bool = True, rotorpy: bool = True) -> dict:
+              mavlink: bool = True, rotorpy: bool = True, say=None) -> dict:
+    """All benchmarks; ``say`` (optional) gets one progress line per stage with its wall time."""
     from .jit import JIT_ENABLED
+
+    say = say or (lambda text: None)
+    stages = ["controller", "plant", "closed_loop", "startup"] + (["rotorpy"] if rotorpy else []) + (
+        ["mavlink"] if mavlink else [])
+    t_start = time.perf_counter()
+    if JIT_ENABLED:
+        from .jit import is_cached
+        from .sim.runner import closed_loop
+
+        if not is_cached(closed_loop):
+            say("compiling kernels (first run only, typically 15-60 s; excluded from every figure)")
+
+    def stage(name, fn, *a):
+        i = stages.index(name) + 1
+        say(f"[{i}/{len(stages)}] {name} ... (elapsed {time.perf_counter() - t_start:.0f} s)")
+        return fn(*a)
 
     res = {
         "machine": {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
                     "cpus": os.cpu_count(), "python": platform.python_version(), "jit": JIT_ENABLED},
-        "controller": bench_controller(calls),
-        "plant": bench_plant(calls),
-        "closed_loop": bench_closed_loop(scenario, reps),
-        "startup": bench_startup(),
+        "controller": stage("controller", bench_controller, calls),
+        "plant": stage("plant", bench_plant, calls),
+        "closed_loop": stage("closed_loop", bench_closed_loop, scenario, reps),
+        "startup": stage("startup", bench_startup),
     }
-    res["rotorpy"] = bench_rotorpy() if rotorpy else None
+    res["rotorpy"] = stage("rotorpy", bench_rotorpy) if rotorpy else None
     if res["rotorpy"]:
         res["rotorpy"]["ratio"] = res["closed_loop"]["rtf_median"] / res["rotorpy"]["rtf"]
-    res["mavlink"] = bench_mavlink(scenario) if mavlink else None
+    res["mavlink"] = stage("mavlink", bench_mavlink, scenario) if mavlink else None
+    say(f"done in {time.perf_counter() - t_start:.0f} s")
     res["targets"] = _check_targets(res)
     return res
 
@@ -262,8 +277,10 @@ def format_table(res: dict) -> str:
 
 
 def cmd_bench(args) -> int:
+    say = (lambda text: None) if args.quiet else (
+        lambda text: print(f"pmrac-mav bench: {text}", file=sys.stderr, flush=True))
     res = run_bench(reps=args.reps, calls=args.calls, scenario=args.scenario,
-                    mavlink=not args.no_mavlink, rotorpy=not args.no_rotorpy)
+                    mavlink=not args.no_mavlink, rotorpy=not args.no_rotorpy, say=say)
     print(json.dumps(res) if args.json else format_table(res))
     return 0
 
@@ -277,4 +294,5 @@ def add_subcommand(sub) -> None:
     b.add_argument("--scenario", default=DEFAULT_SCENARIO, help=f"closed-loop scenario (default {DEFAULT_SCENARIO})")
     b.add_argument("--no-mavlink", action="store_true", help="skip the multi-process MAVLink benchmark")
     b.add_argument("--no-rotorpy", action="store_true", help="skip the RotorPy comparison")
+    b.add_argument("-q", "--quiet", action="store_true", help="no progress lines on stderr")
     b.set_defaults(func=cmd_bench)
