@@ -12,8 +12,8 @@ import pytest
 
 from pmrac_mav.link import transport as T
 from pmrac_mav.link.autopilot import (
-    AckResult, AttitudeSample, Command, CommandAck, CommandKind, EstimateValues, MavlinkAutopilot, MotorCommand,
-    PositionSample, RatesThrustCommand, StatusText, VehicleStatus, printable,
+    AckResult, AttitudeSample, Command, CommandAck, CommandKind, EstimateValues, LandedState, MavlinkAutopilot,
+    MotorCommand, PositionSample, RatesThrustCommand, StatusText, VehicleStatus, printable,
 )
 from pmrac_mav.runtime.companion import CompanionCore, LinkLost, Phase, RuntimeConfig
 
@@ -279,3 +279,57 @@ def test_run_ends_with_link_lost_when_the_autopilot_disappears():
         await ap.close()
 
     asyncio.run(go())
+
+
+def test_rates_output_sends_body_rates_and_collective_thrust_with_allocation_adaptation_off():
+    import numpy as np
+
+    from pmrac_mav.config.controller import ControllerConfig
+    from pmrac_mav.config.vehicle import load_vehicle
+    from pmrac_mav.controller import Controller
+    from pmrac_mav.model.effectiveness import thrust_to_command
+    from pmrac_mav.runtime.companion import layers_for, rates_controller_config, warm_up
+
+    veh = load_vehicle("px4_sih_quadx")
+    ctrl = Controller(veh, rates_controller_config(ControllerConfig()), architecture="hierarchical")
+    warm_up(ctrl)
+    core = CompanionCore(ctrl, RuntimeConfig(output="rates-mavlink", arm=True, offboard=True,
+                                             stream_before_offboard_s=0.0, estimates_hz=0.0), say=lambda s: None)
+    wall, t_us = 0.0, 1_000_000
+    core.tick(wall)
+    core.handle(VehicleStatus(1, False, "POSCTL", False), wall)
+    for _ in range(3):
+        core.handle(CommandAck("stream", AckResult.ACCEPTED), wall)
+    core.handle(LandedState(False), wall)
+
+    def sample(tilt=0.0):
+        nonlocal t_us, wall
+        t_us += 4_000
+        wall += 0.004
+        core.handle(PositionSample(t_us, (0.0, 0.0, -1.0), (0.0, 0.0, 0.0)), wall)
+        c, s_ = math.cos(tilt / 2), math.sin(tilt / 2)
+        core.handle(AttitudeSample(t_us, (c, s_, 0.0, 0.0), (0.0, 0.0, 0.0)), wall)
+
+    sample()
+    idle = core.outbox[-1]
+    assert type(idle) is RatesThrustCommand and idle.thrust == 0.0 and idle.rates == (0.0, 0.0, 0.0)
+    core.handle(CommandAck("mode", AckResult.ACCEPTED), wall)
+    core.handle(CommandAck("arm", AckResult.ACCEPTED), wall)
+    core.handle(VehicleStatus(1, True, "OFFBOARD", True), wall)
+    assert core.phase is Phase.FLYING
+    for _ in range(250):  # 1 s, rolled 0.2 rad: the attitude loop asks to roll back
+        sample(tilt=0.2)
+    out = [m for m in core.outbox if type(m) is RatesThrustCommand]
+    assert out and not any(type(m) is MotorCommand for m in core.outbox)
+    last = out[-1]
+    from pmrac_mav.core import layout as L
+    from pmrac_mav.model.effectiveness import command_to_thrust
+
+    hover = float(thrust_to_command(veh.mass_kg * 9.80665 / 4, ctrl.P[L.P_TMAX], ctrl.P[L.P_THR_FAC]))
+    assert 0.5 * hover < last.thrust <= 1.0  # climbing: above the hover command
+    # normalised as PX4 does: the per-motor command giving T_c / 4 through the thrust curve
+    assert 4 * command_to_thrust(last.thrust, ctrl.P[L.P_TMAX], ctrl.P[L.P_THR_FAC]) == \
+        pytest.approx(ctrl.S[L.S_TC], rel=1e-9)
+    assert last.rates[0] < -0.1 and all(math.isfinite(r) for r in last.rates)
+    np.testing.assert_allclose(ctrl.estimates().lambda_hat, np.ones(4), atol=1e-9)  # adaptive allocation off
+    assert layers_for("rates-mavlink") == ["position (P-MRAC: disturbance estimate)", "attitude"]

@@ -395,7 +395,8 @@ FAST_TELEMETRY_IDS = (mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, mavlink.MAVLIN
                       mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, mavlink.MAVLINK_MSG_ID_SYSTEM_TIME,
                       mavlink.MAVLINK_MSG_ID_SYS_STATUS, mavlink.MAVLINK_MSG_ID_HEARTBEAT)
 """What an autopilot streams: decoded by :class:`FastCodec` on the companion side."""
-FAST_SETPOINT_IDS = (mavlink.MAVLINK_MSG_ID_SET_ACTUATOR_CONTROL_TARGET, mavlink.MAVLINK_MSG_ID_HEARTBEAT)
+FAST_SETPOINT_IDS = (mavlink.MAVLINK_MSG_ID_SET_ACTUATOR_CONTROL_TARGET, mavlink.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET,
+                     mavlink.MAVLINK_MSG_ID_HEARTBEAT)
 """What a companion streams: decoded by :class:`FastCodec` on the SITL side."""
 
 

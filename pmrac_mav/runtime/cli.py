@@ -20,6 +20,7 @@ import math
 import json
 import signal
 import sys
+import time
 from pathlib import Path
 
 EXIT_OK = 0
@@ -281,10 +282,9 @@ def build_companion(args):
     from ..config.vehicle import load_vehicle
     from ..controller import Controller
     from ..jit import is_cached
-    from ..core.step import inner_step, outer_step
     from ..link.autopilot import MavlinkAutopilot
     from ..link.transport import PymavlinkTransport, parse_url
-    from .companion import CompanionCore, CompanionLog, runtime_config_from_toml, warm_up
+    from .companion import CompanionCore, CompanionLog, flight_kernels, runtime_config_from_toml, warm_up
 
     for flag, path in (("--log", args.log), ("--tlog", args.tlog), ("--stats", args.stats)):
         check_writable(flag, path)
@@ -292,8 +292,6 @@ def build_companion(args):
     output = args.output or "actuators-mavlink"
     if output not in OUTPUT_CHOICES:
         raise ValueError(f"--output must be one of {', '.join(OUTPUT_CHOICES)}, got {output!r}")
-    if output == "rates-mavlink":
-        raise ValueError("--output rates-mavlink is not available in this build yet (use actuators-mavlink)")
     if output == "actuators-dds":
         if key is not None:
             raise ValueError("--signing-key signs MAVLink; DDS needs DDS Security or a private network")
@@ -312,6 +310,10 @@ def build_companion(args):
     ctrl_cfg = load_controller_config(ctrl_path)
     if args.parametrisation:
         ctrl_cfg = replace(ctrl_cfg, adaptive=replace(ctrl_cfg.adaptive, parametrisation=args.parametrisation))
+    if output == "rates-mavlink":
+        from .companion import rates_controller_config
+
+        ctrl_cfg = rates_controller_config(ctrl_cfg)
     overrides = dict(
         system_id=args.system_id, target_system=args.target_system, arm=args.arm or None,
         offboard=args.offboard or None, duration_s=args.duration, flight_duration_s=args.flight_duration,
@@ -333,9 +335,12 @@ def build_companion(args):
     say = _say("run", args.quiet)
     controller = Controller(vehicle, ctrl_cfg, architecture=args.controller)
     # every kernel the controller needs, before connecting (a first flight must not compile after arming)
-    if not (is_cached(inner_step) and is_cached(outer_step)):
+    if not all(is_cached(k) for k in flight_kernels()):
         say("compiling kernels (first run only, typically 15-60 s) ...")
-    warm_up(controller)
+    t_warm = time.perf_counter()
+    warm_up(controller, scenario.reference if scenario else None)
+    if time.perf_counter() - t_warm > 2.0:
+        say(f"kernels ready in {time.perf_counter() - t_warm:.1f} s (cached for later runs)")
     log = None
     if args.log:
         log = CompanionLog(args.log, {

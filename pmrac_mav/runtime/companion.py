@@ -43,6 +43,13 @@ can answer armed; the SITL starts a scenario timeline there too, so reference,
 events and the in-process simulator share one clock). ``flight_duration_s``
 ends the run at that reference time.
 
+Outputs (``RuntimeConfig.output``): ``actuators-mavlink`` / ``actuators-dds``
+answer each attitude sample with per-motor commands (the whole controller,
+adaptive allocation included, runs here); ``rates-mavlink`` answers with body
+rates and a collective thrust (the position P-MRAC and the attitude loop run
+here, PX4's rate loop and allocator close the inner loop; the effectiveness
+estimates are not adapted, see :func:`rates_controller_config`).
+
 Safety at the edge:
 
 - samples from anything but the autopilot the link locked onto never get here
@@ -189,11 +196,37 @@ class RunResult:
                 "p99": float(np.percentile(a, 99)), "max": float(a.max())}
 
 
+def rates_controller_config(cfg):
+    """The controller configuration for ``--output rates-mavlink``: the autopilot's rate loop and allocator
+    apply the thrusts, so every law that learns from the companion's own rotor thrusts or torques is off
+    (attitude θ̂_Ap, θ̂_d and Λ̂; the position channel's Λ̂: adaptive allocation off, λ̂ stays 1); the
+    position disturbance estimate θ̂_d (position P-MRAC on the collective thrust) stays on."""
+    from dataclasses import replace
+
+    ad = cfg.adaptive
+    att = replace(ad.attitude, gamma_theta_ap=(0.0, 0.0, 0.0), gamma_theta_d=(0.0, 0.0, 0.0), gamma_lambda=0.0)
+    pos = replace(ad.position, gamma_theta_ap=(0.0, 0.0, 0.0), gamma_lambda=0.0)
+    return replace(cfg, adaptive=replace(ad, attitude=att, position=pos))
+
+
 def layers_for(output: str) -> list[str]:
     """Which control layers run on the companion for an ``--output`` mode (the rest: the autopilot's)."""
     if output == "rates-mavlink":
-        return ["position (P-MRAC)", "attitude"]
+        return ["position (P-MRAC: disturbance estimate)", "attitude"]
     return ["position (P-MRAC)", "attitude", "rates (P-MRAC)", "allocation (adaptive)"]
+
+
+def rates_thrust(ctrl) -> tuple[tuple, float]:
+    """(body-rate command w_c in rad/s, collective thrust 0..1) of the controller's last inner step, for
+    ``--output rates-mavlink``. The thrust is PX4's normalised collective: the motor command that gives
+    T_c / 4 on each rotor through the vehicle's thrust curve (THR_MDL_FAC model)."""
+    from ..core import layout as L
+    from ..model.effectiveness import thrust_to_command
+
+    S, P = ctrl.S, ctrl.P
+    w = (float(S[L.S_WC]), float(S[L.S_WC + 1]), float(S[L.S_WC + 2]))
+    thrust = float(thrust_to_command(S[L.S_TC] / 4.0, P[L.P_TMAX], P[L.P_THR_FAC]))
+    return w, thrust
 
 
 def _euler(q) -> tuple[float, float, float]:
@@ -316,6 +349,7 @@ class CompanionCore:
         self._ref = (np.zeros(3), np.zeros(3), np.zeros(3), 0.0)
         self._cmd = np.zeros(4)
         self._cmd_sent = np.zeros(4)
+        self._rt = ((0.0, 0.0, 0.0), 0.0)   # rates-mavlink: the last (body rates, thrust) command
         self._next_estimates_t = 0.0
         self._start_wall: float | None = None
         self._last_tick_wall: float | None = None
@@ -418,6 +452,10 @@ class CompanionCore:
             self._start_wall = wall
         loop_was_late = self._last_tick_wall is not None and wall - self._last_tick_wall > 5 * TICK_S
         self._last_tick_wall = wall
+        if loop_was_late and self._wall_status is not None:
+            # we stalled (not the autopilot): its heartbeats may be queued behind a backlog or lost in an
+            # overflowing socket buffer; judge its silence from now on
+            self._wall_status = max(self._wall_status, wall)
         if self.phase is Phase.CONNECTING:
             if wall - self._start_wall > self.cfg.connect_timeout_s:
                 self._fail(ConnectionTimeout(f"no heartbeat from an autopilot within "
@@ -619,8 +657,11 @@ class CompanionCore:
         if self.flying and self._outer_done:
             _, cmd = self.ctrl.update_inner(t, self._q, self._w)
             self._cmd[:] = cmd
+            if self.rates_output:
+                self._rt = rates_thrust(self.ctrl)
         else:
             self._cmd[:] = 0.0  # idle: streaming before/without flight
+            self._rt = ((0.0, 0.0, 0.0), 0.0)
         self._answer(s.t_us, self._cmd, t, wall)
         if self.cfg.estimates_hz > 0.0 and self.flying and t >= self._next_estimates_t:
             self._next_estimates_t = t + 1.0 / self.cfg.estimates_hz
@@ -651,7 +692,11 @@ class CompanionCore:
         if self.phase in _NO_SETPOINTS:
             self.counters["setpoints_withheld"] += 1
             return
-        self.outbox.append(MotorCommand(t_us, tuple(cmd[:4].tolist())))
+        if self.rates_output:
+            rates, thrust = self._rt
+            self.outbox.append(RatesThrustCommand(t_us, rates, thrust))
+        else:
+            self.outbox.append(MotorCommand(t_us, tuple(cmd[:4].tolist())))
         self._cmd_sent[:] = cmd
         self._t_answered = t
         self._wall_answered = wall
@@ -994,8 +1039,25 @@ class Companion:
             self._flush()
 
 
-def warm_up(controller) -> None:
-    """Run each controller entry point once (numba compiles or loads its cache), then reset."""
+def flight_kernels() -> list:
+    """Every compiled kernel a flight calls: the controller's steps, the reference trajectory and the
+    attitude conversion (for "compiling kernels" notices: ``jit.is_cached`` of each)."""
+    from ..core.step import inner_step, outer_step
+    from ..model.trajectory import reference_at
+
+    return [inner_step, outer_step, reference_at, quat_to_euler]
+
+
+def warm_up(controller, reference=None) -> None:
+    """Run every kernel a flight needs once (numba compiles or loads its cache), then reset: the
+    controller's entry points, the reference trajectory (``reference``: a scenario reference config, or
+    None for the default hover) and the attitude conversion. Call it before connecting: compiling after
+    arming stalls the companion for seconds (stale telemetry, a safety hold, a failed take-off)."""
+    ref = reference or HoverReference(position_ned_m=(0.0, 0.0, -2.0), yaw_deg=0.0, takeoff_s=DEFAULT_TAKEOFF_S)
+    traj = Trajectory.from_config(ref, InitialConfig(position_ned_m=(0.0, 0.0, 0.0), yaw_deg=0.0, on_ground=True))
+    traj.at(0.5)
+    traj.at(traj.takeoff_s + 1.0)
+    _euler((1.0, 0.0, 0.0, 0.0))
     q = np.array([1.0, 0.0, 0.0, 0.0])
     controller.set_reference(np.zeros(3), np.zeros(3), np.zeros(3), 0.0)
     controller.update_outer(0.0, np.zeros(3), np.zeros(3), q)
