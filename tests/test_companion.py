@@ -362,6 +362,35 @@ async def test_companion_stall_in_real_time_does_not_collapse_the_estimates(vehi
     assert res.flew and not res.safety_hold
 
 
+async def test_signed_link_flies_and_unsigned_frames_are_never_acted_on(vehicle_cfg, warm_controller):
+    from pmrac_mav.link.signing import enable_signing
+
+    key = bytes(range(100, 132))
+    rig = Rig(vehicle_cfg, warm_controller)
+    rig.tr.enable_signing(key, link_id=1)
+    enable_signing(rig.link.mav, key, link_id=2)      # the autopilot's end signs ...
+    enable_signing(rig.link._parser, key)             # ... and checks what the companion sends
+    await rig.fly_to_hover()
+    assert rig.link._parser.signing_stats.accepted > 100 and rig.link._parser.signing_stats.dropped == 0
+    rig.polling = False
+    await asyncio.sleep(0.05)
+    t_ms = int(rig.core.latest_time_s * 1000)
+    n_sp = len(rig.companion_sent("SET_ACTUATOR_CONTROL_TARGET"))
+    # believable but unsigned telemetry with the autopilot's ids (the 3 m position push of the attack)
+    for k in range(50):
+        rig.feed_as(M.MAVLink_local_position_ned_message(t_ms + 1 + k, 3.0, 0, -2, 0, 0, 0))
+        rig.feed_as(M.MAVLink_attitude_quaternion_message(t_ms + 1 + k, 1, 0, 0, 0, 0, 0, 0, [0] * 4))
+    rig.feed_as(M.MAVLink_heartbeat_message(M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_PX4, 0, 0, 3, 3))
+    await asyncio.sleep(0.05)
+    assert rig.tr.signing_stats.unsigned == 101
+    assert len(rig.companion_sent("SET_ACTUATOR_CONTROL_TARGET")) == n_sp
+    assert rig.core.latest_time_s * 1000 == pytest.approx(t_ms, abs=1)
+    assert abs(rig.core._pos[0]) < 0.5  # the forged 3 m never reached the controller
+    rig.polling = True
+    res = await rig.stop()
+    assert res.flew and not res.safety_hold
+
+
 # --------------------------------------------------------------------------- handshake failures
 async def test_no_autopilot_is_a_connection_timeout(warm_controller):
     a, b = memory_pair()
