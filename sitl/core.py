@@ -209,8 +209,11 @@ class VehicleCore:
     def health(self) -> int:
         """SYS_STATUS health bits: sensors and controllers healthy and the pre-arm check passed
         (what MAVSDK's ``is_armable`` and QGroundControl's "Ready" read), unless crashed (then the
-        pre-arm check fails: arming is refused with a STATUSTEXT saying why)."""
-        return SENSORS & ~PREARM_CHECK if self.plant.crashed else SENSORS
+        pre-arm check fails: arming is refused with a STATUSTEXT saying why). The geofence bit
+        is healthy although no fence is present (a ground station that reads an absent fence's
+        health bit, as MAVProxy does, would report a breach otherwise)."""
+        ok = SENSORS & ~PREARM_CHECK if self.plant.crashed else SENSORS
+        return ok | M.MAV_SYS_STATUS_GEOFENCE   # no fence (not present): nothing breached
 
     # ------------------------------------------------------------------ inputs
     def note_setpoint(self, t: float) -> None:

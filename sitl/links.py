@@ -16,6 +16,9 @@ from pmrac_mav.link.transport import (
     read_messages,
 )
 
+MAX_PEERS = 3
+"""A listening (``udpin``) link sends to at most this many peers: the most recent senders."""
+
 
 class Link:
     """One MAVLink connection of the vehicle (its own sequence numbers)."""
@@ -51,7 +54,20 @@ class Link:
         if self.closed:
             return []
         msgs = read_messages(self.conn)
+        clients = getattr(self.conn, "clients", None)
+        if clients is not None and len(clients) > MAX_PEERS:
+            self._trim_peers(clients)
         return msgs if msgs is not None else []
+
+    def _trim_peers(self, clients) -> None:
+        """A listening link answers only its MAX_PEERS most recent senders (pymavlink's ``udpin``
+        would send everything to every address it ever heard from: junk senders must not
+        multiply the traffic)."""
+        alive = getattr(self.conn, "clients_last_alive", {})
+        keep = sorted(clients, key=lambda a: alive.get(a, 0.0), reverse=True)[:MAX_PEERS]
+        for addr in set(clients) - set(keep):
+            clients.discard(addr)
+            alive.pop(addr, None)
 
     def close(self) -> None:
         if not self.closed:

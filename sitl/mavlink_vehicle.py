@@ -53,6 +53,7 @@ from __future__ import annotations
 import collections
 import math
 import select
+import struct
 import threading
 import time
 
@@ -69,8 +70,35 @@ from .streams import DEFAULT_RATES_HZ, ID_TO_STREAM, Streams  # noqa: F401
 
 M = mavlink
 
-DEFAULT_URLS = ("udpout:127.0.0.1:14540", "udpout:127.0.0.1:14550")
-"""Like PX4 SITL: the offboard/API port (MAVSDK, the companion) and the ground-station port."""
+def instance_urls(instance: int = 0) -> tuple[str, str, str]:
+    """The links of SITL instance ``instance`` (0..254), with PX4 SITL's port plan
+    (``ROMFS/px4fmu_common/init.d-posix/px4-rc.mavlink``): the offboard/API link sends to
+    14540 + N (14549 beyond instance 9, as PX4), the ground-station link sends to 14550 (one
+    ground station sees every instance, told apart by system id 1 + N), and the vehicle
+    listens on PX4's local ground-station port 18570 + N, where tools (``inject``,
+    ``profile play``, a second ground station) connect with ``udpout:127.0.0.1:18570``
+    without taking port 14550 from the ground station."""
+    n = instance_number(instance)
+    api = 14540 + n if n <= 9 else 14549
+    return (f"udpout:127.0.0.1:{api}", "udpout:127.0.0.1:14550", f"udpin:127.0.0.1:{18570 + n}")
+
+
+def instance_number(instance) -> int:
+    """``instance`` checked: an integer 0..254 (system id 1 + N must fit); ValueError otherwise."""
+    n = as_int(instance, 0, 254) if not isinstance(instance, bool) else None
+    if n is None:
+        raise ValueError(f"instance must be an integer 0..254, got {instance!r}")
+    return n
+
+
+def instance_system_id(instance: int = 0) -> int:
+    """MAV_SYS_ID of instance N: 1 + N, as PX4 SITL (``init.d-posix/rcS``)."""
+    return 1 + instance_number(instance)
+
+
+DEFAULT_URLS = instance_urls(0)
+"""Like PX4 SITL instance 0: the offboard/API port (MAVSDK, the companion), the ground-station
+port, and the local port tools connect to (see :func:`instance_urls`)."""
 
 HEARTBEAT_PERIOD_S = 1.0
 RESEND_PERIOD_S = 0.5
@@ -82,9 +110,42 @@ CAPABILITIES = (M.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT | M.MAV_PROTOCOL_CAPABIL
                 | M.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
                 | M.MAV_PROTOCOL_CAPABILITY_FLIGHT_TERMINATION | M.MAV_PROTOCOL_CAPABILITY_MAVLINK2)
 
+
+def _package_version() -> str:
+    try:
+        from pmrac_mav import __version__
+        return str(__version__)
+    except ImportError:  # pragma: no cover - the package is always importable here
+        from importlib.metadata import version
+        return version("pmrac-mav")
+
+
+def _encode_version(text: str) -> int:
+    """``major.minor.patch`` as PX4 encodes a version: major << 24 | minor << 16 | patch << 8 | 255
+    (255: a release; 0 for anything that is not plain numbers)."""
+    parts = text.split("+")[0].split(".")[:3]
+    try:
+        major, minor, patch = (int(x) for x in (parts + ["0", "0"])[:3])
+    except ValueError:
+        return 0
+    return (major & 0xFF) << 24 | (minor & 0xFF) << 16 | (patch & 0xFF) << 8 | 255
+
+
+PACKAGE_VERSION = _package_version()
+PACKAGE_SW_VERSION = _encode_version(PACKAGE_VERSION)
+PACKAGE_VERSION_TEXT = PACKAGE_VERSION.encode("ascii", "replace")[:8].ljust(8, b"\0")
+
 FAILURE_UNIT_SYSTEM_MOTOR = 101
 FAILURE_TYPE_OK = 0
 FAILURE_TYPE_OFF = 1
+
+FTP_HEADER = struct.Struct("<HBBBBBBI")
+"""MAVLink FTP payload header: seq, session, opcode, size, req_opcode, burst_complete, padding, offset."""
+FTP_ACK, FTP_NAK = 128, 129
+FTP_TERMINATE_SESSION, FTP_RESET_SESSIONS = 1, 2
+FTP_PATH_OPCODES = frozenset({3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15})
+"""Opcodes that name a file or a session of one (list, open, read, create, write, remove, ...)."""
+FTP_ERR_UNKNOWN_COMMAND, FTP_ERR_FILE_NOT_FOUND = 7, 10
 
 MAX_INTERVAL_US = 3600e6
 """SET_MESSAGE_INTERVAL: longest period accepted (an hour); longer is denied."""
@@ -266,8 +327,11 @@ class MavlinkVehicle:
         for face in self.faces:
             face.read(wall)
         if wall - self._wall_hb >= HEARTBEAT_PERIOD_S:
+            first = self._wall_hb == -math.inf
             self._wall_hb = wall
             self._send_all(self._heartbeat())
+            if first:
+                self._statustext(M.MAV_SEVERITY_INFO, f"pmrac-mav SITL {PACKAGE_VERSION} (as PX4 v1.13.3)")
         lock = self.clock.lockstep
         while self._pending:
             msg, link, self._t_rx = self._pending.popleft()
@@ -358,8 +422,12 @@ class MavlinkVehicle:
                                            status, 3)
 
     def _autopilot_version(self):
-        return M.MAVLink_autopilot_version_message(CAPABILITIES, FLIGHT_SW_VERSION, 0, 0, 0, [0] * 8, [0] * 8,
-                                                   [0] * 8, 0, 0, 0x504D524143 + self.opt.system_id)
+        """PX4's version as this SITL impersonates it (flight_sw_version), this package's version
+        as the middleware (``middleware_sw_version`` encoded like PX4's, the version text in
+        ``middleware_custom_version``)."""
+        return M.MAVLink_autopilot_version_message(
+            CAPABILITIES, FLIGHT_SW_VERSION, PACKAGE_SW_VERSION, 0, 0, [0] * 8, list(PACKAGE_VERSION_TEXT),
+            [0] * 8, 0, 0, 0x504D524143 + self.opt.system_id)
 
     # ------------------------------------------------------------------ messages in
     def _handle(self, msg, link, wall: float) -> None:
@@ -434,6 +502,24 @@ class MavlinkVehicle:
             return
         self.stats["setup_signing"] += 1
         self.core.status(M.MAV_SEVERITY_NOTICE, self.signing.setup(msg.secret_key, msg.initial_timestamp))
+
+    def _on_file_transfer_protocol(self, msg, link, wall) -> None:
+        """MAVLink FTP: there is no file system; answer at once so clients fall back (MAVProxy's
+        parameter download, QGroundControl's component metadata) instead of waiting for a timeout."""
+        if not self._for_me(msg) or len(msg.payload) < FTP_HEADER.size:
+            return
+        seq, session, opcode, _size, _req, _burst, _pad, _offset = FTP_HEADER.unpack_from(bytes(msg.payload))
+        if opcode in (FTP_ACK, FTP_NAK):
+            return  # a reply, not a request
+        self.stats["ftp_requests"] += 1
+        if opcode in (FTP_TERMINATE_SESSION, FTP_RESET_SESSIONS):
+            reply, data = FTP_ACK, b""
+        else:
+            reply = FTP_NAK
+            data = bytes([FTP_ERR_FILE_NOT_FOUND if opcode in FTP_PATH_OPCODES else FTP_ERR_UNKNOWN_COMMAND])
+        payload = FTP_HEADER.pack((seq + 1) & 0xFFFF, session, reply, len(data), opcode, 0, 0, 0) + data
+        link.send(M.MAVLink_file_transfer_protocol_message(0, msg.get_srcSystem(), msg.get_srcComponent(),
+                                                           list(payload.ljust(251, b"\0"))))
 
     def _on_timesync(self, msg, link, wall) -> None:
         if msg.tc1 == 0:

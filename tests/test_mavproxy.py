@@ -62,3 +62,38 @@ def test_mavproxy_sees_a_px4_vehicle_and_reads_its_parameters(tmp_path):
     assert n >= 10  # COM_OF_LOSS_T, SYS_FAILURE_EN, SIM_* ...
     params = (tmp_path / "mav.parm").read_text()
     assert "SYS_FAILURE_EN" in params and "SIM_WIND_DIR" in params
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(_mavproxy() is None, reason="MAVProxy not installed (pip install -e '.[interop]')")
+def test_mavproxy_default_fetch_falls_back_from_ftp_at_once_and_sees_no_fence_breach(tmp_path):
+    """With MAVProxy's defaults (parameters over MAVLink FTP first) the SITL's NAK makes it fall
+    back to the parameter protocol at once; a vehicle without a fence is never reported breached."""
+    port = free_udp_port()
+    sitl = build_sitl(vehicle=load_vehicle(ROOT / "configs/vehicles/px4_sih_quadx.toml"))
+    sitl.open([f"udpout:127.0.0.1:{port}"])
+    out = tmp_path / "mavproxy.out"
+    with SitlThread(sitl), out.open("w") as fh:
+        p = subprocess.Popen([sys.executable, _mavproxy(), f"--master=udpin:127.0.0.1:{port}",
+                              "--non-interactive", "--cmd=param fetch"],
+                             stdout=fh, stderr=subprocess.STDOUT, cwd=tmp_path,
+                             env=dict(os.environ, PYTHONUNBUFFERED="1"))
+        try:
+            deadline = time.monotonic() + WAIT_S
+            while time.monotonic() < deadline and p.poll() is None:
+                if re.search(r"Received \d+ parameters", out.read_text()):
+                    break
+                time.sleep(0.2)
+            time.sleep(3.0)  # a few SYS_STATUS more
+        finally:
+            if p.poll() is None:
+                os.kill(p.pid, signal.SIGTERM)
+                try:
+                    p.wait(30)
+                except subprocess.TimeoutExpired:
+                    os.kill(p.pid, signal.SIGKILL)
+                    p.wait(30)
+    text = out.read_text()
+    assert re.search(r"Received \d+ parameters", text), text[-2000:]
+    assert sitl.stats["ftp_requests"] >= 1      # MAVProxy asked over FTP first, and was answered
+    assert "fence breach" not in text, text[-2000:]
