@@ -237,7 +237,7 @@ def test_bad_vehicle_file_contents(tmp_path):
 
 
 def test_inline_vehicle(tmp_path):
-    import tomllib
+    from pmrac_mav.config.schema import tomllib  # tomllib, or tomli on Python 3.10
 
     vdata = tomllib.loads(VEHICLE.read_text())
     data = tomllib.loads(BASE)
