@@ -6,7 +6,9 @@ DDS participant with PX4's topic names) translates messages into the core's
 entry points and reads its state for telemetry:
 
 - inputs: :meth:`VehicleCore.apply_motor_command` (normalised 0..1 per motor,
-  NaN = stopped), :meth:`VehicleCore.note_setpoint`, and the commander's entry points
+  NaN = stopped), :meth:`VehicleCore.apply_rates_command` (body rates and
+  collective thrust, closed by PX4's rate loop and allocation in
+  :mod:`sitl.rate_control`), :meth:`VehicleCore.note_setpoint`, and the commander's entry points
   (:class:`sitl.commander.Commander`: ``arm_disarm``, ``set_mode_command``,
   ``land``, ``takeoff``, ``terminate``) plus :meth:`inject_motor_failure`;
 - outputs: :meth:`sample` (the sensor outputs at this instant),
@@ -38,6 +40,7 @@ from pmrac_mav.model.wind import horizontal_wind
 from .commander import AUTO_RATE_HZ, Commander
 from .params import PARAM_SPECS, Params
 from .plant import advance
+from .rate_control import RATE_LOOP_HZ, RateController
 from .streams import PREARM_CHECK, SENSORS, euler
 from .timeline import TimelinePlayer
 from .truth_log import TruthLog
@@ -136,6 +139,10 @@ class VehicleCore:
         self._wind_down_m_s = 0.0
         self.commander = Commander(self)
         self.commander.auto_steps = self._steps(AUTO_RATE_HZ)
+        self.rate_controller = RateController(self.vehicle, self.params)
+        self.rates_active = False     # OFFBOARD body-rate setpoints drive the motors (through the rate loop)
+        self._rate_steps = self._steps(RATE_LOOP_HZ)
+        self._rate_next_step = 0
         self.timeline = TimelinePlayer(events, self.vehicle)
         self._timeline_target = _TimelineTarget(self)
         self.timeline_zero: float | None = 0.0 if self.opt.timeline_start == "boot" else None
@@ -167,6 +174,7 @@ class VehicleCore:
         self.timeline_zero = 0.0 if self.opt.timeline_start == "boot" else None
         self.timeline_start = self.timeline_zero
         self._log_next_step = 0
+        self.rates_active = False
         self._meas_step = -1
         self.apply_efficiency()
         self.apply_wind()
@@ -226,11 +234,34 @@ class VehicleCore:
         c.note_setpoint(t)
         if c.armed and c.custom_mode == PX4_MODE_OFFBOARD:
             c.resume_if_stale()
+            self.rates_active = False
             self.set_motor_cmd_list(controls)
             self.stats["sp_applied"] += 1
             return True
         self.stats["sp_ignored"] += 1
         return False
+
+    def apply_rates_command(self, t: float, rates_frd, thrust: float) -> bool:
+        """Body-rate (rad/s FRD, (3,), finite) and collective-thrust (normalised 0..1) setpoint at
+        plant time ``t``: noted for the offboard stream; if armed in OFFBOARD the rate loop flies it
+        from now on (at RATE_LOOP_HZ). Returns True if applied."""
+        c = self.commander
+        c.note_setpoint(t)
+        if not (c.armed and c.custom_mode == PX4_MODE_OFFBOARD):
+            self.stats["sp_ignored"] += 1
+            return False
+        c.resume_if_stale()
+        if not self.rates_active:
+            self.rates_active = True
+            self.rate_controller.reset()
+            self._rate_next_step = self.plant.step_count
+        self.rate_controller.set_setpoint(rates_frd, thrust)
+        self.stats["sp_applied"] += 1
+        return True
+
+    def _rate_step(self, t: float) -> None:
+        m, _ = self.sample()
+        self.set_motor_cmd(self.rate_controller.step(t, m[10:13], self.plant.on_ground))
 
     # ------------------------------------------------------------------ motors
     def set_motor_cmd(self, cmd) -> None:
@@ -339,6 +370,8 @@ class VehicleCore:
             nxt = c.auto_next_step
         if self.truth_log is not None and self._log_next_step < nxt:
             nxt = self._log_next_step
+        if self.rates_active and c.offboard_active and self._rate_next_step < nxt:
+            nxt = self._rate_next_step
         if not self.timeline.done and self.timeline_start is not None:
             t_ev = self.timeline_origin_s() + self.timeline.events[len(self.timeline.applied)].t_s
             nxt = min(nxt, int(math.ceil(t_ev / self.dt_s - 1e-9)))
@@ -361,6 +394,11 @@ class VehicleCore:
         if c.auto_active and step >= c.auto_next_step:
             c.auto_control(t)
             c.auto_next_step = step + c.auto_steps
+        if not c.offboard_active:
+            self.rates_active = False
+        elif self.rates_active and step >= self._rate_next_step:
+            self._rate_step(t)
+            self._rate_next_step = step + self._rate_steps
         if self.truth_log is not None and step >= self._log_next_step:
             self.truth_log.write(self, t)
             self._log_next_step = step + self._log_steps

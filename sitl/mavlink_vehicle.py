@@ -32,8 +32,11 @@ What it does, as PX4 does it:
 - Parameter protocol (:mod:`sitl.params`), telemetry streams on the simulated
   clock (:mod:`sitl.streams`), rates settable with ``SET_MESSAGE_INTERVAL``.
 - Offboard: ``SET_ACTUATOR_CONTROL_TARGET`` (``controls[0..3]`` = motors
-  1..4, normalised 0..1, NaN = stopped) drives the motors only when armed and
-  in OFFBOARD; entry and loss as in :mod:`sitl.commander`.
+  1..4, normalised 0..1, NaN = stopped) or ``SET_ATTITUDE_TARGET`` with the
+  attitude ignored (body rates + collective thrust, flown by PX4's rate loop
+  and allocation, :mod:`sitl.rate_control`) drive the motors only when armed
+  and in OFFBOARD; either stream counts for OFFBOARD entry; entry and loss as
+  in :mod:`sitl.commander`.
 - Mission protocol stub (count 0), ``TIMESYNC`` answers, forwarding of the
   companion's NAMED_VALUE_FLOAT / DEBUG_FLOAT_ARRAY / STATUSTEXT to the other
   links (so a ground station's tlog records the adaptive estimates).
@@ -134,6 +137,10 @@ def _encode_version(text: str) -> int:
 PACKAGE_VERSION = _package_version()
 PACKAGE_SW_VERSION = _encode_version(PACKAGE_VERSION)
 PACKAGE_VERSION_TEXT = PACKAGE_VERSION.encode("ascii", "replace")[:8].ljust(8, b"\0")
+
+ATT_IGNORE = M.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE
+RATES_IGNORE = (M.ATTITUDE_TARGET_TYPEMASK_BODY_ROLL_RATE_IGNORE | M.ATTITUDE_TARGET_TYPEMASK_BODY_PITCH_RATE_IGNORE
+                | M.ATTITUDE_TARGET_TYPEMASK_BODY_YAW_RATE_IGNORE)
 
 FAILURE_UNIT_SYSTEM_MOTOR = 101
 FAILURE_TYPE_OK = 0
@@ -393,12 +400,18 @@ class MavlinkVehicle:
             self.clock.on_sample_sent(wall)
         return sample
 
-    def _on_answer(self, time_usec: int, wall: float) -> None:
-        """A setpoint stamped ``time_usec`` arrived: it answers the awaited sample (lockstep)."""
-        if not self.answered and self._awaited_us is not None and (time_usec == 0 or time_usec >= self._awaited_us):
+    def _on_answer(self, time_usec: int, wall: float, resolution_us: int = 1) -> None:
+        """A setpoint stamped ``time_usec`` arrived: it answers the awaited sample (lockstep). A stamp of
+        coarser resolution (SET_ATTITUDE_TARGET: ms) matches the sample's time rounded to it."""
+        awaited = self._awaited_us
+        if awaited is None or self.answered:
+            return
+        if resolution_us > 1:
+            awaited = int(round(awaited / resolution_us)) * resolution_us
+        if time_usec == 0 or time_usec >= awaited:
             self.answered = True
             self.clock.on_answer(wall, self.plant.t_s)
-            if time_usec == self._awaited_us:  # sample out -> its answer in, as the autopilot sees it
+            if time_usec == awaited:  # sample out -> its answer in, as the autopilot sees it
                 self.answer_latency_s.append(self._t_rx - self._sample_sent_perf)
 
     # ------------------------------------------------------------------ messages out
@@ -471,6 +484,24 @@ class MavlinkVehicle:
             self.stats["sp_wrong_group"] += 1
             return
         self.core.apply_motor_command(t, controls)
+
+    def _on_set_attitude_target(self, msg, link, wall) -> None:
+        """Body rates + collective thrust with the attitude ignored (type_mask ATTITUDE_IGNORE), as PX4
+        flies them in OFFBOARD (:mod:`sitl.rate_control`); other uses of the message are not simulated."""
+        if not self._for_me(msg):
+            self.stats["sp_foreign"] += 1
+            return
+        mask = msg.type_mask
+        rates = (msg.body_roll_rate, msg.body_pitch_rate, msg.body_yaw_rate)
+        if not mask & ATT_IGNORE or mask & RATES_IGNORE:
+            self.stats["sp_attitude_unsupported"] += 1
+            return
+        if not all(math.isfinite(v) for v in rates) or not math.isfinite(msg.thrust):
+            self.stats["sp_rejected"] += 1
+            return
+        t = self.plant.t_s
+        self._on_answer(msg.time_boot_ms * 1000, wall, resolution_us=1000)
+        self.core.apply_rates_command(t, rates, msg.thrust)
 
     def _on_param_request_list(self, msg, link, wall) -> None:
         self.param_protocol.on_request_list(msg, link)

@@ -60,7 +60,20 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
     ParamSpec("SIM_MOT2_EFF", "REAL32", 1.0, 0.0, 1.0, "", "SITL: efficiency lambda of motor 2"),
     ParamSpec("SIM_MOT3_EFF", "REAL32", 1.0, 0.0, 1.0, "", "SITL: efficiency lambda of motor 3"),
     ParamSpec("SIM_MOT4_EFF", "REAL32", 1.0, 0.0, 1.0, "", "SITL: efficiency lambda of motor 4"),
+    *(spec for axis, short, p_max, p_default, i_default, d_default in (
+        ("ROLLRATE", "RR", 0.5, 0.15, 0.2, 0.003), ("PITCHRATE", "PR", 0.6, 0.15, 0.2, 0.003),
+        ("YAWRATE", "YR", 0.6, 0.2, 0.1, 0.0))
+      for spec in (
+        ParamSpec(f"MC_{axis}_P", "REAL32", p_default, 0.0 if short == "YR" else 0.01, p_max, "",
+                  f"PX4: {axis.lower()} P gain (rate loop of SET_ATTITUDE_TARGET body rates)"),
+        ParamSpec(f"MC_{axis}_I", "REAL32", i_default, 0.0, 10.0, "", f"PX4: {axis.lower()} I gain"),
+        ParamSpec(f"MC_{axis}_D", "REAL32", d_default, 0.0, 0.1, "", f"PX4: {axis.lower()} D gain"),
+        ParamSpec(f"MC_{axis}_K", "REAL32", 1.0, 0.01, 5.0, "", f"PX4: {axis.lower()} controller gain K"),
+        ParamSpec(f"MC_{short}_INT_LIM", "REAL32", 0.3, 0.0, 1.0, "", f"PX4: {axis.lower()} integrator limit"),
+    )),
 )
+"""PX4's MC_* rate-loop gains: defaults and lower bounds from PX4's mc_rate_control_params.c (also the
+upper bounds of P and K); the upper bounds of I, D and the integrator limits are this simulator's."""
 
 
 class Params:
