@@ -459,3 +459,22 @@ async def test_autopilot_clock_reset_in_flight_is_a_safety_hold(vehicle_cfg, war
     assert rig.core.counters["time_resets"] == 1 and rig.core.counters["time_outliers"] == n - 1
     rig.polling = True
     await rig.stop()
+
+
+def test_companion_log_as_ulog(tmp_path):
+    pytest.importorskip("pyulog")
+    from pyulog import ULog
+
+    log = CompanionLog(None, {"source": "test"}, ulog=tmp_path / "c.ulg")
+    for k in range(3):
+        log.write({"t_s": 1.0 + 0.02 * k, "pos_n": 0.1 * k, "pos_d": -2.0, "lambda_hat_3": 0.8, "armed": True,
+                   "cmd_1": 0.5, "safety_hold": False})
+    log.event("phase flying -> safety_hold: test", "WARNING")
+    log.close()
+    u = ULog(str(tmp_path / "c.ulg"))
+    pos = u.get_dataset("vehicle_local_position").data
+    assert list(pos["timestamp"]) == [1_000_000, 1_020_000, 1_040_000]
+    assert pos["x"][2] == pytest.approx(0.2, abs=1e-6)
+    comp = u.get_dataset("pmrac_companion").data
+    assert list(comp["armed"]) == [1, 1, 1] and comp["cmd[0]"][0] == pytest.approx(0.5)
+    assert any("safety_hold" in m.message for m in u.logged_messages)

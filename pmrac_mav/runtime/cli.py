@@ -286,7 +286,7 @@ def build_companion(args):
     from ..link.transport import PymavlinkTransport, parse_url
     from .companion import CompanionCore, CompanionLog, flight_kernels, runtime_config_from_toml, warm_up
 
-    for flag, path in (("--log", args.log), ("--tlog", args.tlog), ("--stats", args.stats)):
+    for flag, path in (("--log", args.log), ("--ulog", args.ulog), ("--tlog", args.tlog), ("--stats", args.stats)):
         check_writable(flag, path)
     key = signing_key_of(args)
     output = args.output or "actuators-mavlink"
@@ -342,8 +342,8 @@ def build_companion(args):
     if time.perf_counter() - t_warm > 2.0:
         say(f"kernels ready in {time.perf_counter() - t_warm:.1f} s (cached for later runs)")
     log = None
-    if args.log:
-        log = CompanionLog(args.log, {
+    if args.log or args.ulog:
+        log = CompanionLog(args.log, ulog=args.ulog, meta={
             "source": "pmrac-mav run", "controller": args.controller, "vehicle": vehicle.name,
             "scenario": scenario.name if scenario else "companion", "connect": args.connect,
             "output": cfg.output, "inner_hz": cfg.inner_hz, "outer_hz": cfg.outer_hz,
@@ -494,6 +494,8 @@ def _add_run(sub) -> None:
     p.add_argument("--actuator-group", type=int, help="SET_ACTUATOR_CONTROL_TARGET group_mlx (default 0)")
     p.add_argument("--actuator-range", choices=("unit", "symmetric"), help="controls 0..1 (default) or -1..1")
     p.add_argument("--log", metavar="FILE", help="controller log CSV (one row per outer step, flushed)")
+    p.add_argument("--ulog", metavar="FILE", help="the controller log as ULog (PX4's format: Flight Review, "
+                   "PlotJuggler, 'pmrac-mav plot'), with phase changes as log messages")
     p.add_argument("--tlog", metavar="FILE", help="telemetry log of all MAVLink traffic")
     p.add_argument("--stats", metavar="FILE", help="write counters and latency percentiles as JSON at exit")
     p.add_argument("--quiet", action="store_true", help="no status lines on stderr")

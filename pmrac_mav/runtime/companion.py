@@ -368,6 +368,9 @@ class CompanionCore:
             raise TransitionError(f"companion phase {old.value} -> {phase.value} is not allowed")
         self.phase = phase
         self.transitions.append((self._wall, old.value, phase.value, why))
+        if self.log is not None and hasattr(self.log, "event"):
+            self.log.event(f"phase {old.value} -> {phase.value}" + (f": {why}" if why else ""),
+                           "WARNING" if phase is Phase.SAFETY_HOLD else "INFO")
         if why:
             self.say(why)
 
