@@ -62,10 +62,10 @@ import time
 
 import numpy as np
 
-from pmrac_mav.link.transport import mavlink, px4_mode_name
+from pmrac_mav.link.transport import PX4_MODE_OFFBOARD, mavlink, px4_mode_name
 
 from .clock import LockstepClock, RealTimeClock
-from .commander import as_int, finite
+from .commander import OFFBOARD_MAX_GAP_S, as_int, finite
 from .core import SitlOptions, VehicleCore
 from .links import Link, MemoryLink, SignControl  # noqa: F401  (MemoryLink: part of this module's interface)
 from .params import PARAM_SPECS, ParamProtocol  # noqa: F401  (PARAM_SPECS: part of this module's interface)
@@ -154,6 +154,9 @@ FTP_PATH_OPCODES = frozenset({3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15})
 """Opcodes that name a file or a session of one (list, open, read, create, write, remove, ...)."""
 FTP_ERR_UNKNOWN_COMMAND, FTP_ERR_FILE_NOT_FOUND = 7, 10
 
+SETPOINT_LIMIT = 1e3
+"""A SET_ACTUATOR_CONTROL_TARGET control beyond this magnitude is rejected, not clipped."""
+
 MAX_INTERVAL_US = 3600e6
 """SET_MESSAGE_INTERVAL: longest period accepted (an hour); longer is denied."""
 
@@ -216,6 +219,8 @@ class MavlinkVehicle:
         self._wall_hb = -math.inf
         self._wall_resend = -math.inf
         self._stop_requested = threading.Event()
+        self._sp_owner: tuple | None = None      # (link, system id, component id) of the setpoint stream
+        self.rx_by_system = collections.Counter()  # messages handled per source system id
 
     # ------------------------------------------------------------------ state (read-only views)
     @property
@@ -294,6 +299,9 @@ class MavlinkVehicle:
         self.faces.append(face)
 
     def close(self) -> None:
+        if self.signing.active or any(self.signing.counts().values()):
+            self.stats.update({f"signing_{k}": v for k, v in self.signing.counts().items()})
+        self.stats.update({f"rx_from_system_{k}": v for k, v in self.rx_by_system.items()})
         for link in self.links:
             link.close()
         for face in self.faces:
@@ -446,6 +454,7 @@ class MavlinkVehicle:
     def _handle(self, msg, link, wall: float) -> None:
         kind = msg.get_type()
         self.stats["rx_" + kind] += 1
+        self.rx_by_system[msg.get_srcSystem()] += 1
         handler = getattr(self, "_on_" + kind.lower(), None)
         if handler is not None:
             try:
@@ -474,10 +483,12 @@ class MavlinkVehicle:
             self.stats["sp_foreign"] += 1
             return
         controls = msg.controls[0:4]
-        if any(math.isinf(c) for c in controls):
-            self.stats["sp_rejected"] += 1  # NaN means "stopped"; an infinite value means nothing
+        if any(math.isinf(c) or abs(c) > SETPOINT_LIMIT for c in controls if c == c):
+            self.stats["sp_rejected"] += 1  # NaN means "stopped"; an infinite or absurd value means nothing
             return
         t = self.plant.t_s
+        if not self._setpoint_source_ok(msg, link, t):
+            return
         self._on_answer(msg.time_usec, wall)
         if msg.group_mlx != self.opt.actuator_group:
             self.core.note_setpoint(t)
@@ -500,8 +511,28 @@ class MavlinkVehicle:
             self.stats["sp_rejected"] += 1
             return
         t = self.plant.t_s
+        if not self._setpoint_source_ok(msg, link, t):
+            return
         self._on_answer(msg.time_boot_ms * 1000, wall, resolution_us=1000)
         self.core.apply_rates_command(t, rates, msg.thrust)
+
+    def _setpoint_source_ok(self, msg, link, t: float) -> bool:
+        """Offboard setpoints are taken from one source (link, system id, component id) at a time:
+        the one streaming. Another source is ignored (counted) while the vehicle flies OFFBOARD on
+        the current one or its stream is alive; it can take over once the stream has stopped
+        outside OFFBOARD. (PX4 takes setpoints from any sender; a second sender, or a forger on
+        another link, would fight the companion for the motors.)"""
+        src = (id(link), msg.get_srcSystem(), msg.get_srcComponent())
+        owner = self._sp_owner
+        if owner == src:
+            return True
+        c = self.commander
+        if owner is not None and ((c.armed and c.custom_mode == PX4_MODE_OFFBOARD)
+                                  or (c.last_sp_t is not None and t - c.last_sp_t <= OFFBOARD_MAX_GAP_S)):
+            self.stats["sp_other_source"] += 1
+            return False
+        self._sp_owner = src
+        return True
 
     def _on_param_request_list(self, msg, link, wall) -> None:
         self.param_protocol.on_request_list(msg, link)

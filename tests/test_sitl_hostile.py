@@ -106,9 +106,10 @@ def test_hostile_setpoints_and_intervals(vehicle_cfg):
     assert gcs.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1.0).result == M.MAV_RESULT_ACCEPTED
     stream_setpoints(gcs, [0.2] * 4, 0.2)
     gcs.setpoint([math.inf, 0.3, -math.inf, 0.3])
-    gcs.setpoint([1e38, -1e38, math.nan, 0.5])        # clipped: 1, 0, stopped, 0.5
+    gcs.setpoint([1e38, -1e38, math.nan, 0.5])        # absurd: rejected
+    gcs.setpoint([1.5, -0.5, math.nan, 0.5])          # clipped: 1, 0, stopped, 0.5
     gcs.run(0.01)
-    assert v.stats["sp_rejected"] == 1
+    assert v.stats["sp_rejected"] == 2
     np.testing.assert_allclose(v.motor_cmd, [1.0, 0.0, 0.0, 0.5])
     # SET_MESSAGE_INTERVAL: non-finite or absurd periods are denied, the stream keeps its rate
     before = v.streams["ATTITUDE_QUATERNION"].interval_steps
