@@ -1,0 +1,449 @@
+"""The bundled SITL as a native DDS participant with PX4's uXRCE-DDS topics.
+
+The SITL vehicle core (:class:`sitl.core.VehicleCore`: plant, parameters,
+commander, scenario timeline) behind the topics a companion sees on real PX4
+through the Micro XRCE-DDS agent -- here without any agent: this process is a
+DDS participant itself (cyclonedds), so CI can fly ``--output actuators-dds``.
+Types, names and versions come from :mod:`pmrac_mav.link.dds.px4_msgs`
+(generated from the PX4 tree).
+
+Publishes (simulated clock, µs since the SITL started, as PX4 does with
+``UXRCE_DDS_SYNCT=0``):
+
+- ``rt/fmu/out/vehicle_odometry``: position/velocity NED, q, body rates, at
+  the inner-loop sample rate (PX4: 100 Hz rate limit);
+- ``rt/fmu/out/sensor_combined``: gyro and specific force at the same
+  instants (PX4: the IMU rate);
+- ``rt/fmu/out/vehicle_status_v2`` at 2 Hz and on every change;
+  ``rt/fmu/out/vehicle_land_detected`` at 1 Hz and on change;
+  ``rt/fmu/out/vehicle_command_ack_v1`` for every ``vehicle_command`` addressed
+  to it (to its sender).
+
+Subscribes ``rt/fmu/in/offboard_control_mode`` (the offboard stream: only
+``direct_actuator`` is supported, anything else is counted and ignored, as
+PX4's control allocator would overwrite the motors), ``rt/fmu/in/actuator_motors``
+(``control[0..3]`` in PX4's CA_ROTOR order = this project's rotor order,
+0..1, NaN = stopped; applied when armed in OFFBOARD with a fresh
+``direct_actuator`` mode) and ``rt/fmu/in/vehicle_command`` (DO_SET_MODE,
+COMPONENT_ARM_DISARM, NAV_LAND, NAV_TAKEOFF, DO_FLIGHTTERMINATION,
+INJECT_FAILURE; others are acknowledged UNSUPPORTED).
+
+Lockstep (:class:`sitl.clock.LockstepClock`): an ``actuator_motors`` whose
+``timestamp_sample`` is at least the last odometry sample's time (or 0)
+answers it and lets the physics advance to the next sample; offboard loss,
+SIM_ACT_LOSS_T and COM_OF_LOSS_T run on simulated time exactly as behind the
+MAVLink face.
+
+Networking: loopback only by default (cyclonedds configured for 127.0.0.1,
+multicast off, unicast discovery to 127.0.0.1), one DDS domain per vehicle.
+"""
+
+from __future__ import annotations
+
+import collections
+import math
+import os
+import select
+import threading
+import time
+
+from pmrac_mav.link.dds.participant import Participant
+from pmrac_mav.link.transport import PX4_MODE_OFFBOARD, mavlink, px4_mode
+
+from .clock import LockstepClock, RealTimeClock
+from .commander import as_int, finite
+from .core import SitlOptions, VehicleCore
+
+M = mavlink
+
+DEFAULT_RATES_HZ = {"odometry": 250.0, "status": 2.0, "landed": 1.0}
+"""Sample (odometry + sensor_combined), vehicle_status, vehicle_land_detected rates (simulated time)."""
+OFFBOARD_MODE_FRESH_S = 0.5
+"""An actuator_motors sample drives the motors only if a direct_actuator offboard_control_mode
+arrived within this much simulated time (PX4 checks the mode against COM_OF_LOSS_T)."""
+RESEND_PERIOD_S = 0.5
+"""Lockstep, before the first answer: re-publish the frozen t = 0 samples this often (wall clock)."""
+
+# PX4 main/sub mode -> vehicle_status.nav_state
+_NAV_STATE = {(1, 0): 0, (2, 0): 1, (3, 0): 2, (4, 4): 3, (4, 3): 4, (4, 5): 5, (5, 0): 10, (6, 0): 14,
+              (7, 0): 15, (4, 2): 17, (4, 6): 18, (4, 1): 4, (4, 8): 19, (4, 9): 20}
+CMD_NAV_LAND, CMD_NAV_TAKEOFF, CMD_DO_SET_MODE, CMD_TERMINATE = 21, 22, 176, 185
+CMD_ARM_DISARM, CMD_INJECT_FAILURE = 400, 420
+FAILURE_UNIT_SYSTEM_MOTOR, FAILURE_TYPE_OK, FAILURE_TYPE_OFF = 101, 0, 1
+
+
+def nav_state(custom_mode: int) -> int:
+    main, sub = px4_mode(custom_mode)
+    return _NAV_STATE.get((main, sub if main == 4 else 0), 4)
+
+
+class DdsVehicle:
+    """The SITL core behind PX4's DDS topics (see module docstring).
+
+    ``run()`` loops until :meth:`stop`; :meth:`poll` is one iteration. The
+    participant is created by :meth:`open` (construction does no I/O).
+    """
+
+    def __init__(self, plant, *, options: SitlOptions | None = None, clock=None, events=(), log=None,
+                 domain_id: int = 0, namespace: str = "", interface: str | None = "127.0.0.1",
+                 rates_hz: dict | None = None):
+        self.opt = options or SitlOptions()
+        self.stats = collections.Counter()
+        self.core = VehicleCore(plant, options=self.opt, events=events, log=log, stats=self.stats)
+        self.commander = self.core.commander
+        self.plant = plant
+        self.clock = clock or RealTimeClock()
+        self.domain_id = int(domain_id)
+        self.namespace = namespace
+        self.interface = interface
+        rates = {**DEFAULT_RATES_HZ, **(rates_hz or {})}
+        unknown = set(rates) - set(DEFAULT_RATES_HZ)
+        if unknown:
+            raise ValueError(f"unknown DDS stream(s) {sorted(unknown)}; known: {', '.join(DEFAULT_RATES_HZ)}")
+        self._dt = plant.dt_s
+        self._steps = {k: max(1, int(round(1.0 / (v * self._dt)))) for k, v in rates.items()}
+        self._next = {k: 0 for k in self._steps}
+        self.position_hz = None
+        self.dp: Participant | None = None
+        self._w = {}
+        self._inbox: collections.deque = collections.deque()
+        self._rfd = self._wfd = None
+        self._wake_armed = threading.Event()
+        self._stop = threading.Event()
+        self._boundary_done = False
+        self.answered = True
+        self._awaited_us: int | None = None
+        self._sample_sent_perf = 0.0
+        self._t_rx = 0.0
+        self.answer_latency_s: collections.deque = collections.deque(maxlen=200_000)
+        self._last_direct_t: float | None = None
+        self._status_key = None
+        self._landed_key = None
+        self._wall_resend = 0.0
+        self.core.status_sinks.append(lambda sev, text: None)
+
+    # ------------------------------------------------------------------ lifecycle
+    def open(self) -> None:
+        self.dp = Participant(self.domain_id, interface=self.interface, namespace=self.namespace)
+        m = self.dp.msgs
+        for key, base, name in (("odometry", "fmu/out/vehicle_odometry", "VehicleOdometry"),
+                                ("imu", "fmu/out/sensor_combined", "SensorCombined"),
+                                ("status", "fmu/out/vehicle_status", "VehicleStatus"),
+                                ("landed", "fmu/out/vehicle_land_detected", "VehicleLandDetected"),
+                                ("ack", "fmu/out/vehicle_command_ack", "VehicleCommandAck")):
+            self._w[key] = self.dp.writer(base, name)
+        self._rfd, self._wfd = os.pipe()
+        os.set_blocking(self._rfd, False)
+        os.set_blocking(self._wfd, False)
+        for key, base, name in (("offboard", "fmu/in/offboard_control_mode", "OffboardControlMode"),
+                                ("motors", "fmu/in/actuator_motors", "ActuatorMotors"),
+                                ("command", "fmu/in/vehicle_command", "VehicleCommand")):
+            self.dp.reader(base, name, self._listener(key))
+        self._msgs = m
+        if self.opt.log_path:
+            self.core.open_log(self.opt.log_path)
+
+    def _listener(self, key: str):
+        def cb(sample):  # cyclonedds' thread: queue it and wake the loop
+            self._inbox.append((key, sample, time.perf_counter()))
+            if not self._wake_armed.is_set():
+                self._wake_armed.set()
+                try:
+                    os.write(self._wfd, b"x")
+                except (BlockingIOError, OSError):
+                    pass
+        return cb
+
+    def close(self) -> None:
+        if self.dp is not None:
+            self.dp.close()
+            self.dp = None
+        for fd in (self._rfd, self._wfd):
+            if fd is not None:
+                try:
+                    os.close(fd)
+                except OSError:
+                    pass
+        self._rfd = self._wfd = None
+        self.core.close()
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    # ------------------------------------------------------------------ loop
+    def run(self, *, duration_s: float | None = None, wall_timeout_s: float | None = None) -> None:
+        wall0 = time.monotonic()
+        while not self._stop.is_set():
+            now = time.monotonic()
+            if wall_timeout_s is not None and now - wall0 > wall_timeout_s:
+                break
+            if duration_s is not None and self.plant.t_s >= duration_s:
+                break
+            wait = self.poll(now)
+            if wait > 0.0 and not self._inbox:
+                select.select([self._rfd], [], [], wait)
+
+    def poll(self, wall_s: float | None = None) -> float:
+        """One iteration: handle what arrived, advance per the clock. Returns the wall time to wait."""
+        wall = time.monotonic() if wall_s is None else wall_s
+        if self._wake_armed.is_set():
+            self._wake_armed.clear()
+            try:
+                while os.read(self._rfd, 4096):
+                    pass
+            except (BlockingIOError, OSError):
+                pass
+        lock = self.clock.lockstep
+        while self._inbox:
+            key, sample, self._t_rx = self._inbox.popleft()
+            self._handle(key, sample, wall)
+            if lock and self.answered:
+                self._advance(math.inf, stop_at_sample=True, wall=wall)
+        target = self.clock.may_step(wall, self.plant.t_s, self.answered)
+        if target is None:
+            if not self._boundary_done:
+                self._advance(self.plant.t_s, stop_at_sample=True, wall=wall)
+            elif lock and not self.clock.engaged and wall - self._wall_resend >= RESEND_PERIOD_S:
+                self._wall_resend = wall
+                self._publish_sample()
+                self._publish_status(force=True)
+                self._publish_landed(force=True)
+        else:
+            self._advance(target, stop_at_sample=lock and not self.clock.free_running, wall=wall)
+        if self.core.truth_log is not None:
+            self.core.truth_log.flush(wall)
+        return self.clock.wait_s(wall, self.plant.t_s, self._next_boundary_step() * self._dt)
+
+    def _next_boundary_step(self) -> int:
+        nxt = min(self.core.next_step(), min(self._next.values()))
+        return max(nxt, self.plant.step_count + 1) if self._boundary_done else max(nxt, self.plant.step_count)
+
+    def _advance(self, until_s: float, *, stop_at_sample: bool, wall: float) -> None:
+        limit = self.plant.t_s + 1.0 if math.isinf(until_s) else until_s
+        while True:
+            if not self._boundary_done:
+                self._boundary_done = True
+                if self._boundary(wall) and stop_at_sample:
+                    return
+            nxt = self._next_boundary_step()
+            if nxt * self._dt > limit + 1e-9:
+                return
+            self.core.plant_step(nxt - self.plant.step_count)
+            self._boundary_done = False
+
+    def _position_due(self, step: int) -> bool:
+        # the companion's link takes the first sample of each outer period as its position sample
+        # (pmrac_mav.link.dds.link: a bucket rule on the sample time); the timeline starts there too
+        if self.position_hz is None:
+            return step >= self._next["odometry"]
+        period = max(1, int(round(1.0 / (self.position_hz * self._dt))))
+        return step % period == 0 and step >= self._next["odometry"]
+
+    def _boundary(self, wall: float) -> bool:
+        step = self.plant.step_count
+        landed_changed = self.core.boundary(lambda: self._position_due(step))
+        if landed_changed is not None:
+            self._publish_landed(force=True)
+        elif step >= self._next["landed"]:
+            self._publish_landed(force=True)
+        self._publish_status(force=step >= self._next["status"])
+        sample = False
+        if step >= self._next["odometry"]:
+            self._awaited_us = self._t_us()
+            self.answered = False
+            self._sample_sent_perf = time.perf_counter()  # before the write: the answer may beat its return
+            self._publish_sample()
+            self._next["odometry"] = (step // self._steps["odometry"] + 1) * self._steps["odometry"]
+            self.clock.on_sample_sent(wall)
+            sample = True
+        return sample
+
+    # ------------------------------------------------------------------ publishing
+    def _t_us(self) -> int:
+        return int(round(self.plant.t_s * 1e6))
+
+    def _publish_sample(self) -> None:
+        m, acc = self.core.sample()
+        t = self._t_us()
+        msgs = self._msgs
+        self._w["odometry"](msgs.VehicleOdometry(
+            timestamp=t, timestamp_sample=t, pose_frame=1, position=m[0:3], q=m[6:10], velocity_frame=1,
+            velocity=m[3:6], angular_velocity=m[10:13], position_variance=[0.0] * 3,
+            orientation_variance=[0.0] * 3, velocity_variance=[0.0] * 3, reset_counter=0, quality=100))
+        period = self._steps["odometry"] * self._dt
+        self._w["imu"](msgs.SensorCombined(
+            timestamp=t, gyro_rad=m[10:13], gyro_integral_dt=int(round(period * 1e6)),
+            accelerometer_timestamp_relative=0, accelerometer_m_s2=acc, accelerometer_integral_dt=int(
+                round(period * 1e6))))
+
+    def _publish_status(self, force: bool = False) -> None:
+        c = self.commander
+        key = (c.armed, c.custom_mode, c.failsafe)
+        if not force and key == self._status_key:
+            return
+        self._status_key = key
+        step = self.plant.step_count
+        self._next["status"] = (step // self._steps["status"] + 1) * self._steps["status"]
+        nav = nav_state(c.custom_mode)
+        self._w["status"](self._msgs.VehicleStatus(
+            timestamp=self._t_us(), arming_state=2 if c.armed else 1, nav_state=nav,
+            nav_state_user_intention=nav, nav_state_display=nav, failsafe=bool(c.failsafe),
+            system_id=self.opt.system_id, component_id=self.opt.component_id,
+            pre_flight_checks_pass=not self.plant.crashed))
+
+    def _publish_landed(self, force: bool = False) -> None:
+        step = self.plant.step_count
+        self._next["landed"] = (step // self._steps["landed"] + 1) * self._steps["landed"]
+        state = self.commander.landed_state
+        landed = state == M.MAV_LANDED_STATE_ON_GROUND
+        self._w["landed"](self._msgs.VehicleLandDetected(
+            timestamp=self._t_us(), ground_contact=landed, maybe_landed=landed, landed=landed, at_rest=landed))
+
+    # ------------------------------------------------------------------ input
+    def _handle(self, key: str, s, wall: float) -> None:
+        self.stats["rx_" + key] += 1
+        t = self.plant.t_s
+        if key == "motors":
+            controls = [float(x) for x in s.control[:4]]
+            if any(math.isinf(x) for x in controls):
+                self.stats["sp_rejected"] += 1  # NaN = stopped; infinity means nothing
+                return
+            self._on_answer(int(s.timestamp_sample), wall)
+            fresh = self._last_direct_t is not None and t - self._last_direct_t <= OFFBOARD_MODE_FRESH_S
+            if not fresh:
+                self.stats["sp_without_direct_actuator"] += 1
+                return
+            self.core.apply_motor_command(t, controls)
+        elif key == "offboard":
+            if s.direct_actuator:
+                self._last_direct_t = t
+                self.core.note_setpoint(t)
+            else:
+                self.stats["offboard_mode_unsupported"] += 1
+        elif key == "command":
+            self._command(s)
+
+    def _on_answer(self, t_us: int, wall: float) -> None:
+        if not self.answered and self._awaited_us is not None and (t_us == 0 or t_us >= self._awaited_us):
+            self.answered = True
+            self.clock.on_answer(wall, self.plant.t_s)
+            if t_us == self._awaited_us:
+                self.answer_latency_s.append(self._t_rx - self._sample_sent_perf)
+
+    def _command(self, s) -> None:
+        if int(s.target_system) not in (0, self.opt.system_id):
+            self.stats["cmd_foreign"] += 1  # PX4 ignores commands for other systems (no ack)
+            return
+        cmd = int(s.command)
+        p = (s.param1, s.param2, s.param3, s.param4, s.param5, s.param6, s.param7)
+        self.stats[f"cmd_{cmd}"] += 1
+        c = self.commander
+        if any(math.isinf(v) for v in p):
+            result = M.MAV_RESULT_DENIED
+        elif cmd == CMD_DO_SET_MODE:
+            result = c.set_mode_command(p[0], p[1], p[2])
+        elif cmd == CMD_ARM_DISARM:
+            result = c.arm_disarm(p[0], p[1])
+        elif cmd == CMD_NAV_LAND:
+            result = c.land()
+        elif cmd == CMD_NAV_TAKEOFF:
+            result = c.takeoff()
+        elif cmd == CMD_TERMINATE:
+            result = c.terminate(p[0])
+        elif cmd == CMD_INJECT_FAILURE:
+            result = self._inject_failure(p)
+        else:
+            result = M.MAV_RESULT_UNSUPPORTED
+        if result != M.MAV_RESULT_ACCEPTED:
+            self.stats["cmd_not_accepted"] += 1
+        self._w["ack"](self._msgs.VehicleCommandAck(
+            timestamp=self._t_us(), command=cmd, result=int(result), target_system=int(s.source_system),
+            target_component=int(s.source_component), from_external=False))
+        self._publish_status()
+
+    def _inject_failure(self, p) -> int:
+        if not self.core.params["SYS_FAILURE_EN"]:
+            self.core.status(M.MAV_SEVERITY_WARNING, "failure injection disabled (SYS_FAILURE_EN = 0)")
+            return M.MAV_RESULT_DENIED
+        unit, ftype, instance = as_int(p[0], 0, 255), as_int(p[1], 0, 255), as_int(p[2], 0, 255)
+        if unit is None or ftype is None or instance is None:
+            return M.MAV_RESULT_DENIED
+        if unit != FAILURE_UNIT_SYSTEM_MOTOR or ftype not in (FAILURE_TYPE_OK, FAILURE_TYPE_OFF):
+            return M.MAV_RESULT_UNSUPPORTED
+        if instance > 4:
+            return M.MAV_RESULT_DENIED
+        self.core.inject_motor_failure(instance, ftype == FAILURE_TYPE_OFF)
+        return M.MAV_RESULT_ACCEPTED
+
+    # ------------------------------------------------------------------ views
+    @property
+    def armed(self) -> bool:
+        return self.commander.armed
+
+    @property
+    def offboard(self) -> bool:
+        return self.commander.custom_mode == PX4_MODE_OFFBOARD
+
+    def answer_latency_ms(self) -> dict:
+        import numpy as np
+        a = np.asarray(self.answer_latency_s, dtype=float) * 1e3
+        if a.size == 0:
+            return {"n": 0}
+        return {"n": int(a.size), "p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99))}
+
+
+def build_dds_sitl(*, scenario=None, vehicle=None, seed: int | None = None, lockstep: bool = False,
+                   lockstep_timeout_s: float | None = None, options: SitlOptions | None = None, sensors=None,
+                   log=None, domain_id: int = 0, namespace: str = "", interface: str | None = "127.0.0.1",
+                   rates_hz: dict | None = None) -> DdsVehicle:
+    """A DDS vehicle ready to :meth:`~DdsVehicle.open`, from a scenario or a bare vehicle config
+    (the same set-up as :func:`sitl.mavlink_vehicle.build_sitl`: the sample rate is the
+    scenario's inner-loop rate, the position bucket its outer-loop rate)."""
+    from .clock import DEFAULT_LOCKSTEP_TIMEOUT_S
+    from .mavlink_vehicle import warm_up_plant
+    from .plant import Plant
+
+    warm_up_plant(scenario.vehicle if scenario is not None else vehicle)
+    opt = options or SitlOptions()
+    events = ()
+    rates = dict(rates_hz or {})
+    position_hz = None
+    if scenario is not None:
+        ini = scenario.initial
+        pos = (ini.position_ned_m[0], ini.position_ned_m[1], 0.0)
+        plant = Plant(scenario.vehicle, physics_rate_hz=scenario.physics_rate_hz, sensors=scenario.sensors,
+                      seed=scenario.seed if seed is None else seed, initial_pos_ned=pos,
+                      initial_yaw_rad=math.radians(ini.yaw_deg))
+        events = scenario.events
+        rates.setdefault("odometry", scenario.controller_rates.inner_hz)
+        position_hz = scenario.controller_rates.outer_hz
+        delay = opt.timeline_delay_s + (0.0 if ini.on_ground else scenario.reference.takeoff_s)
+        opt = SitlOptions(**{**opt.__dict__, "timeline_delay_s": delay})
+    else:
+        if vehicle is None:
+            raise ValueError("build_dds_sitl needs a scenario or a vehicle")
+        plant = Plant(vehicle, sensors=sensors, seed=0 if seed is None else seed)
+    clock = (LockstepClock(lockstep_timeout_s or DEFAULT_LOCKSTEP_TIMEOUT_S) if lockstep else RealTimeClock())
+    v = DdsVehicle(plant, options=opt, clock=clock, events=events, log=log, domain_id=domain_id,
+                   namespace=namespace, interface=interface, rates_hz=rates)
+    v.position_hz = position_hz
+    return v
+
+
+class DdsSitlThread:
+    """Run a :class:`DdsVehicle` in a background thread (``with DdsSitlThread(v): ...``)."""
+
+    def __init__(self, vehicle: DdsVehicle, *, join_timeout_s: float = 30.0):
+        self.vehicle = vehicle
+        self.join_timeout_s = join_timeout_s
+        self.thread = threading.Thread(target=vehicle.run, name="sitl-dds", daemon=True)
+
+    def __enter__(self) -> DdsVehicle:
+        self.vehicle.open()
+        self.thread.start()
+        return self.vehicle
+
+    def __exit__(self, *exc) -> None:
+        self.vehicle.stop()
+        self.thread.join(self.join_timeout_s)
+        self.vehicle.close()
