@@ -274,6 +274,8 @@ def build_parser() -> argparse.ArgumentParser:
         add_runtime = None
     if add_runtime is not None:
         add_runtime(sub)
+    from sitl.px4_hil.cli import add_subcommand as add_px4sim  # PX4's external simulator (px4sim)
+    add_px4sim(sub)
     return p
 
 
