@@ -98,7 +98,7 @@ class HilOptions:
     timeline_delay_s: float = 0.0
 
     def __post_init__(self):
-        if not (isinstance(self.port, int) and 1 <= self.port <= 65535):
+        if not (isinstance(self.port, int) and 0 <= self.port <= 65535):   # 0: any free port (tests)
             raise ValueError(f"--px4-port must be 1..65535, got {self.port!r}")
         if self.speed is not None and not (math.isfinite(self.speed) and 0.01 <= self.speed <= 1000.0):
             raise ValueError(f"--speed must be in [0.01, 1000], got {self.speed!r}")
@@ -393,6 +393,7 @@ class HilSimulator:
         self._log = None
         self._log_every = max(1, int(round(1.0 / (LOG_RATE_HZ * SAMPLE_S))))
         self._rx_buf: collections.deque = collections.deque()
+        self.port = self.opt.port
         self.trace: list = []      # (t_s, N, E, D, armed) at LOG_RATE_HZ, truth
 
     # ------------------------------------------------------------------ helpers
@@ -427,16 +428,17 @@ class HilSimulator:
             raise HilError(f"cannot listen on {self.opt.host}:{self.opt.port}: {exc.strerror or exc}") from None
         s.listen(1)
         self._server = s
+        self.port = s.getsockname()[1]
         if self.opt.inject_url:
             self.inject = InjectionPort(self.opt.inject_url, self)
-        return s.getsockname()[1]
+        return self.port
 
     def _accept(self) -> None:
         deadline = time.monotonic() + self.opt.connect_timeout_s
         while not self._stop.is_set():
             left = deadline - time.monotonic()
             if left <= 0:
-                raise HilError(f"PX4 did not connect to {self.opt.host}:{self.opt.port} within "
+                raise HilError(f"PX4 did not connect to {self.opt.host}:{self.port} within "
                                f"{self.opt.connect_timeout_s:g} s (is PX4 SITL running with PX4_SIM_MODEL=none_iris "
                                f"and this port = 4560 + its instance?)")
             r, _, _ = select.select([self._server], [], [], min(left, 0.2))
@@ -571,7 +573,7 @@ class HilSimulator:
                 self.stats["bad_in_a_row"] += new_bad
                 if self.stats["bad_in_a_row"] >= MAX_BAD_FRAMES_IN_A_ROW:
                     raise HilError(f"PX4 link: {self.stats['bad_in_a_row']} malformed MAVLink frames in a row "
-                                   f"on {self.opt.host}:{self.opt.port} (not PX4's simulator stream?)")
+                                   f"on {self.opt.host}:{self.port} (not PX4's simulator stream?)")
             if self._stop.is_set():
                 return None
             now = time.monotonic()
@@ -580,8 +582,11 @@ class HilSimulator:
                     raise HilError(f"PX4 stopped answering: no HIL_ACTUATOR_CONTROLS for "
                                    f"{self.opt.answer_timeout_s:g} s at PX4 time {t_us} us (PX4 frozen or dead)")
                 if now - self.wall_connect > self.opt.first_answer_timeout_s:
+                    bad = self.codec.bad_frames
                     raise HilError(f"PX4 connected but sent no HIL_ACTUATOR_CONTROLS within "
-                                   f"{self.opt.first_answer_timeout_s:g} s (wrong airframe, or not PX4?)")
+                                   f"{self.opt.first_answer_timeout_s:g} s "
+                                   + (f"({bad} malformed MAVLink frames: not PX4's simulator stream?)" if bad
+                                      else "(wrong airframe, or not PX4?)"))
                 self.stats["unanswered"] += 1
                 return False
             r, _, _ = select.select([sock], [], [], min(deadline - now, 0.5))

@@ -1,0 +1,355 @@
+"""The plant as PX4's external simulator: message encoding, airframe, and the lockstep loop
+against a minimal fake PX4 over real loopback TCP sockets (no PX4 needed)."""
+
+from __future__ import annotations
+
+import csv
+import math
+import socket
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import common as M
+
+from pmrac_mav.cli import main
+from pmrac_mav.config.scenario import load_scenario
+from pmrac_mav.config.vehicle import load_vehicle
+from sitl.dynamics import moment_map
+from sitl.px4_hil import airframe as af
+from sitl.px4_hil.messages import HilCodec
+from sitl.px4_hil.sensors import (FIELDS_BARO, FIELDS_IMU, FIELDS_MAG, HOME_ALT_M, HOME_LAT_DEG, HOME_LON_DEG,
+                                  MAG_STRENGTH_GAUSS, HilNoise, HilSensors, ned_to_geodetic)
+from sitl.px4_hil.simulator import HilOptions, HilSimulator, from_scenario
+
+DATA = Path(__file__).resolve().parents[1] / "pmrac_mav" / "data"
+VEHICLE = load_vehicle(DATA / "vehicles" / "px4_sih_quadx.toml")
+G = 9.80665
+
+
+def _decode_all(raw: bytes) -> list:
+    """Decode with a plain (non-robust) pymavlink parser: any framing/CRC error raises."""
+    mav = M.MAVLink(None)
+    return mav.parse_buffer(raw) or []
+
+
+# ------------------------------------------------------------------ encoding
+def test_hil_messages_decode_with_pymavlink_and_carry_px4_units():
+    s = HilSensors(HilNoise.perfect())
+    yaw = math.radians(90.0)
+    q = (math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2))      # heading East
+    codec = HilCodec()
+    vals, fields = s.hil_sensor(0, (0.0, 0.0, -10.0), q, (0.01, -0.02, 0.03), (0.0, 0.0, -G))
+    raw = codec.hil_sensor(4000, vals, fields)
+    gps = s.hil_gps(1.5, (100.0, 0.0, -10.0), (1.0, 2.0, -0.5))
+    raw += codec.hil_gps(gps)
+    raw += codec.hil_state_quaternion(s.hil_state(4000, (0.0, 0.0, -10.0), (0.0, 0.0, 0.0), q, (0, 0, 0),
+                                                  (0.0, 0.0, -G)))
+    msgs = _decode_all(raw)
+    assert [m.get_type() for m in msgs] == ["HIL_SENSOR", "HIL_GPS", "HIL_STATE_QUATERNION"]
+    hs, hg, hq = msgs
+    assert [m.get_header().seq for m in msgs] == [0, 1, 2]
+    assert hs.time_usec == 4000 and hs.id == 0
+    # every group complete on sample 0 (PX4 checks the group's bits together)
+    assert hs.fields_updated & FIELDS_IMU == FIELDS_IMU
+    assert hs.fields_updated & FIELDS_MAG == FIELDS_MAG
+    assert hs.fields_updated & FIELDS_BARO == FIELDS_BARO
+    assert hs.fields_updated & 0x0400 == 0          # no differential pressure
+    assert (hs.xacc, hs.yacc) == (0.0, 0.0) and hs.zacc == pytest.approx(-G, abs=1e-5)
+    assert (hs.xgyro, hs.ygyro, hs.zgyro) == pytest.approx((0.01, -0.02, 0.03), abs=1e-7)
+    mag = np.array([hs.xmag, hs.ymag, hs.zmag])
+    assert np.linalg.norm(mag) == pytest.approx(MAG_STRENGTH_GAUSS, rel=1e-5)
+    # heading East: the field's North component appears on body -y, East on body +x
+    ned = s.mag_ned
+    assert mag == pytest.approx([ned[1], -ned[0], ned[2]], abs=1e-6)
+    alt = HOME_ALT_M + 10.0
+    assert hs.pressure_alt == pytest.approx(alt, abs=1e-3)
+    assert hs.abs_pressure == pytest.approx(1013.25 * (1 - 2.25577e-5 * alt) ** 5.25588, rel=1e-6)
+    assert 950.0 < hs.abs_pressure < 960.0 and hs.temperature == pytest.approx(15 - 0.0065 * alt, abs=1e-4)
+    # GPS: fix 3D, >= 6 satellites, a point 100 m north of home
+    assert hg.fix_type == 3 and hg.satellites_visible >= 6 and hg.eph > 0 and hg.epv > 0
+    dlat = math.radians(hg.lat * 1e-7 - HOME_LAT_DEG)
+    assert dlat * 6371000.0 == pytest.approx(100.0, abs=0.02)
+    assert hg.lon * 1e-7 == pytest.approx(HOME_LON_DEG, abs=1e-7)
+    assert hg.alt == round(alt * 1000) and (hg.vn, hg.ve, hg.vd) == (100, 200, -50)
+    assert hg.cog == round(math.degrees(math.atan2(2.0, 1.0)) * 100)
+    assert hq.attitude_quaternion == pytest.approx(q, abs=1e-7) and hq.zacc == -1000
+    # mag and baro refresh at their own rates, groups flagged only then
+    _, f1 = s.hil_sensor(1, (0, 0, 0), q, (0, 0, 0), (0, 0, -G))
+    assert f1 == FIELDS_IMU
+
+
+def test_actuator_controls_stream_parsing_is_robust():
+    ref = M.MAVLink(None, srcSystem=1, srcComponent=1)
+    frames = b"".join(M.MAVLink_hil_actuator_controls_message(4000 * i, [0.1 * i] * 4 + [0.0] * 12, 129, 1).pack(ref)
+                      for i in range(1, 6))
+    bad = bytearray(frames[:30])
+    bad[-3] ^= 0xFF                                  # first frame corrupted (CRC fails)
+    codec = HilCodec()
+    got = []
+    data = bytes(b"\x00\x13garbage" + bad + frames[30:])
+    for i in range(0, len(data), 7):                # arbitrary TCP chunking
+        got += codec.feed(data[i:i + 7])
+    assert [m.time_usec for m in got] == [8000, 12000, 16000, 20000]
+    assert got[0].controls[:4] == pytest.approx([0.2] * 4) and got[0].mode & 128
+    assert codec.bad_frames >= 1
+
+
+# ------------------------------------------------------------------ airframe
+def test_airframe_matches_vehicle_and_plant_yaw_convention():
+    p = af.px4_params(VEHICLE)
+    assert p["CA_ROTOR_COUNT"] == 4
+    wm = moment_map(VEHICLE)     # plant: column i = [-y_i, x_i, s_i kappa]
+    for n in range(4):
+        assert (p[f"CA_ROTOR{n}_PX"], p[f"CA_ROTOR{n}_PY"]) == (VEHICLE.rotors[n].x_m, VEHICLE.rotors[n].y_m)
+        assert p[f"CA_ROTOR{n}_KM"] == pytest.approx(wm[2, n])       # PX4 yaw torque KM*T about FRD z
+    assert p["MPC_THR_HOVER"] == pytest.approx(VEHICLE.mass_kg * G / 4 / VEHICLE.thrust_max_n, abs=1e-4)
+    # the shipped files are what the generator makes of the bundled vehicle
+    assert (DATA / "px4" / "22100_none_pmrac_quadx").read_text() == af.airframe_text(VEHICLE)
+    env_lines = (DATA / "px4" / "px4_sih_quadx.env").read_text().splitlines()
+    assert env_lines == [f"{k}={v}" for k, v in af.px4_env(VEHICLE).items()]
+    assert af.rotor_map(VEHICLE, af.read_airframe(DATA / "px4" / "22100_none_pmrac_quadx")) == (0, 1, 2, 3)
+
+
+def test_rotor_map_follows_the_airframe_and_rejects_a_foreign_one(tmp_path):
+    p = af.px4_params(VEHICLE)
+    swapped = dict(p)
+    for key in ("PX", "PY", "KM"):  # PX4 numbering with rotors 0 and 2 exchanged
+        swapped[f"CA_ROTOR0_{key}"], swapped[f"CA_ROTOR2_{key}"] = p[f"CA_ROTOR2_{key}"], p[f"CA_ROTOR0_{key}"]
+    assert af.rotor_map(VEHICLE, swapped) == (2, 1, 0, 3)
+    iris = tmp_path / "iris"
+    iris.write_text("param set-default CA_ROTOR_COUNT 4\n" + "".join(
+        f"param set-default CA_ROTOR{n}_PX {x}\nparam set-default CA_ROTOR{n}_PY {y}\n"
+        for n, (x, y) in enumerate([(0.1515, 0.245), (-0.1515, -0.1875), (0.1515, -0.245), (-0.1515, 0.1875)])))
+    with pytest.raises(ValueError, match="CA_ROTOR0 .* matches no single rotor"):
+        af.rotor_map(VEHICLE, af.read_airframe(iris))
+
+
+# ------------------------------------------------------------------ fake PX4 over TCP
+class FakePx4:
+    """Minimal PX4 simulator_mavlink stand-in: TCP client, answers each HIL_SENSOR after the first
+    ``silent`` ones with HIL_ACTUATOR_CONTROLS (armed, hover thrust + altitude PD on the barometer)."""
+
+    def __init__(self, port: int, *, silent: int = 12, alt_ref_m: float = 1.0, stop_after: int | None = None,
+                 nan_at: tuple = (), garbage: bool = False):
+        self.port, self.silent, self.alt_ref = port, silent, alt_ref_m
+        self.stop_after, self.nan_at, self.garbage = stop_after, set(nan_at), garbage
+        self.sensor_times: list[int] = []
+        self.fields: list[int] = []
+        self.gps_at: list[int] = []
+        self.state_n = 0
+        self.error: BaseException | None = None
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.hover = af.hover_command(VEHICLE)
+        self._alt0 = None
+        self._vd = 0.0
+
+    def start(self):
+        self.thread.start()
+        return self
+
+    def _run(self):
+        try:
+            self._loop()
+        except BaseException as exc:  # noqa: BLE001 - re-raised by the test
+            self.error = exc
+
+    def _loop(self):
+        for _ in range(100):
+            try:
+                sock = socket.create_connection(("127.0.0.1", self.port), timeout=5.0)
+                break
+            except ConnectionRefusedError:
+                time.sleep(0.05)
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        mav = M.MAVLink(None, srcSystem=1, srcComponent=1)
+        with sock:
+            while True:
+                if self.garbage:
+                    sock.sendall(b"\xfd\x09" + bytes(range(40)))
+                try:
+                    data = sock.recv(65536)
+                except (ConnectionResetError, socket.timeout):
+                    return
+                if not data:
+                    return
+                for m in mav.parse_buffer(data) or []:
+                    kind = m.get_type()
+                    if kind == "HIL_GPS":
+                        self.gps_at.append(len(self.sensor_times))
+                        self._vd = m.vd / 100.0
+                    elif kind == "HIL_STATE_QUATERNION":
+                        self.state_n += 1
+                    elif kind == "HIL_SENSOR":
+                        self.sensor_times.append(m.time_usec)
+                        self.fields.append(m.fields_updated)
+                        if m.fields_updated & FIELDS_BARO == FIELDS_BARO:
+                            if self._alt0 is None:
+                                self._alt0 = m.pressure_alt
+                            self._alt = m.pressure_alt - self._alt0
+                        n = len(self.sensor_times)
+                        if self.garbage or n <= self.silent:
+                            continue
+                        if self.stop_after is not None and n > self.stop_after:
+                            continue
+                        u = self.hover + 0.15 * (self.alt_ref - self._alt) + 0.15 * self._vd
+                        u = min(max(u, 0.0), 1.0)
+                        c = [math.nan if n in self.nan_at else u] + [u] * 3
+                        sock.sendall(M.MAVLink_hil_actuator_controls_message(
+                            m.time_usec, c + [0.0] * 12, 128 | 1, 1).pack(mav))
+
+
+def _scenario_file(tmp_path) -> Path:
+    f = tmp_path / "hil.toml"
+    f.write_text(f"""
+name = "hil_fake"
+duration_s = 10.0
+seed = 3
+vehicle = "{(DATA / 'vehicles' / 'px4_sih_quadx.toml').as_posix()}"
+[initial]
+position_ned_m = [0.0, 0.0, 0.0]
+on_ground = true
+[reference]
+kind = "hover"
+position_ned_m = [0.0, 0.0, -1.0]
+[[events]]
+t_s = 1.0
+type = "wind"
+speed_m_s = 2.0
+from_deg = 270.0
+""")
+    return f
+
+
+def test_lockstep_against_a_fake_px4_rises_holds_and_injects(tmp_path):
+    sc = load_scenario(_scenario_file(tmp_path))
+    # the injection port: we listen like a ground station / `pmrac-mav inject` would
+    gcs = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    gcs.bind(("127.0.0.1", 0))
+    gcs.settimeout(0.01)
+    log = tmp_path / "truth.csv"
+    opt = HilOptions(port=0, speed=None, duration_s=4.0, log_path=str(log), boot_wait_s=0.02,
+                     inject_url=f"udpout:127.0.0.1:{gcs.getsockname()[1]}", timeline_start="boot")
+    sim = from_scenario(sc, options=opt)
+    port = sim.listen()
+    fake = FakePx4(port, nan_at=(300, 301)).start()
+    run = threading.Thread(target=sim.run, daemon=True)
+    run.start()
+    # live injection while it flies: SIM_MOT1_EFF = 0.9 over the plant's own port
+    gm = M.MAVLink(None, srcSystem=255, srcComponent=190)
+    peer, got_value, sent, t0 = None, None, False, time.monotonic()
+    while time.monotonic() - t0 < 30 and got_value is None and run.is_alive():
+        try:
+            data, addr = gcs.recvfrom(4096)
+        except socket.timeout:
+            continue
+        for m in gm.parse_buffer(data) or []:
+            if m.get_type() == "HEARTBEAT":
+                assert m.autopilot == M.MAV_AUTOPILOT_PX4
+                peer = addr
+            if peer is not None and sim.t_s > 3.7 and not sent:   # late: the fake PX4 has no attitude control
+                sent = True
+                gcs.sendto(M.MAVLink_param_set_message(1, 1, b"SIM_MOT1_EFF", 0.9, M.MAV_PARAM_TYPE_REAL32)
+                           .pack(gm), peer)
+            elif m.get_type() == "PARAM_VALUE" and m.param_id == "SIM_MOT1_EFF":
+                got_value = m.param_value
+    run.join(60)
+    gcs.close()
+    assert not run.is_alive()
+    fake.thread.join(10)
+    assert fake.error is None
+    s = sim.summary()
+    assert got_value == pytest.approx(0.9)
+    assert sim.plant.efficiency[0] == pytest.approx(0.9)
+    # PX4's clock: starts at 4000 us, exactly +4000 per sample
+    t = np.array(fake.sensor_times)
+    assert t[0] == 4000 and np.all(np.diff(t) == 4000)
+    assert len(t) == s["samples"] == 1000
+    # lockstep: once answered, every sample was answered before the plant stepped
+    assert s["unanswered_boot_samples"] >= 12
+    assert s["answers"] == s["samples"] - s["unanswered_boot_samples"]
+    assert s["stale_answers"] == 0 and s["nonfinite_controls"] == 2 and not s["crashed"]
+    # rates: GPS every 25 samples (10 Hz), mag every 2, baro every 5
+    assert np.all(np.diff(fake.gps_at) == 25)
+    f = np.array(fake.fields)
+    assert np.all(((f & FIELDS_MAG) == FIELDS_MAG) == (np.arange(len(f)) % 2 == 0))
+    assert np.all(((f & FIELDS_BARO) == FIELDS_BARO) == (np.arange(len(f)) % 5 == 0))
+    assert fake.state_n == 200
+    # the vehicle rose to the fake's 1 m and held it (truth log)
+    rows = list(csv.DictReader(log.open()))
+    d = np.array([float(r["pos_d_m"]) for r in rows])
+    tt = np.array([float(r["t_s"]) for r in rows])
+    assert d.min() < -0.6
+    assert np.all(np.abs(d[tt > 3.0] + 1.0) < 0.35)
+    # the scenario timeline acted on the plant: 2 m/s wind towards East from t = 1 s
+    we = np.array([float(r["wind_e_m_s"]) for r in rows])
+    assert np.all(we[tt < 0.99] == 0.0) and np.all(we[tt > 1.01] == pytest.approx(2.0))
+    assert float(rows[-1]["pos_e_m"]) > 0.5 and float(rows[-1]["lambda_1"]) == pytest.approx(0.9)
+
+
+def test_controls_reach_vehicle_rotors_through_the_map():
+    sim = HilSimulator(VEHICLE, rotor_map=(2, 1, 0, 3), options=HilOptions(inject_url=None))
+    msg = M.MAVLink_hil_actuator_controls_message(4000, [0.1, 0.2, 0.3, 1.7] + [0.0] * 12, 128, 1)
+    sim._take_controls(msg)
+    sim._apply_controls()
+    assert sim.motor_cmd == pytest.approx([0.3, 0.2, 0.1, 1.0]) and sim.stats["clamped_controls"] == 1
+    sim._take_controls(M.MAVLink_hil_actuator_controls_message(8000, [0.5] * 16, 0, 1))   # disarmed
+    sim._apply_controls()
+    assert not sim.armed and np.all(sim.motor_cmd == 0.0)
+
+
+# ------------------------------------------------------------------ bad input: one line, exit 1/2
+def _cli(args, capsys):
+    rc = main(["px4sim", "--quiet", "--no-inject", *args])
+    err = capsys.readouterr().err.strip().splitlines()
+    return rc, err
+
+
+HOVER = str(DATA / "scenarios" / "hover.toml")
+
+
+def test_port_in_use_and_px4_never_connecting(capsys):
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    s.listen(1)
+    port = s.getsockname()[1]
+    try:
+        rc, err = _cli(["--scenario", HOVER, "--px4-port", str(port)], capsys)
+    finally:
+        s.close()
+    assert rc == 1 and len(err) == 1 and "already in use" in err[0]
+    rc, err = _cli(["--scenario", HOVER, "--px4-port", str(port), "--connect-timeout", "0.3"], capsys)
+    assert rc == 1 and len(err) == 1 and "did not connect" in err[0]
+
+
+@pytest.mark.parametrize("kind", ["silent", "stops", "garbage"])
+def test_px4_not_answering_or_malformed(kind, capsys):
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    fake = FakePx4(port, silent=10 ** 9 if kind == "silent" else 12, stop_after=40 if kind == "stops" else None,
+                   garbage=kind == "garbage").start()
+    rc, err = _cli(["--scenario", HOVER, "--px4-port", str(port), "--free", "--first-answer-timeout", "0.5",
+                    "--answer-timeout", "0.5"], capsys)
+    fake.thread.join(10)
+    assert rc == 1 and len(err) == 1, err
+    assert {"silent": "sent no HIL_ACTUATOR_CONTROLS", "stops": "stopped answering",
+            "garbage": "malformed MAVLink frames"}[kind] in err[0]
+
+
+def test_bad_arguments_and_missing_px4(tmp_path, capsys, monkeypatch):
+    rc, err = _cli(["--scenario", HOVER, "--speed", "-1"], capsys)
+    assert rc == 2 and len(err) == 1 and "--speed" in err[0]
+    bad = tmp_path / "bad.toml"
+    bad.write_text("duration_s = 'x'\n")
+    rc, err = _cli(["--scenario", str(bad)], capsys)
+    assert rc == 2 and len(err) == 1
+    monkeypatch.setenv("PX4_SITL_DIR", str(tmp_path / "nowhere"))
+    rc, err = _cli(["--scenario", HOVER, "--with-px4"], capsys)
+    assert rc == 1 and len(err) == 1 and "PX4 not found at PX4_SITL_DIR" in err[0]
+    monkeypatch.delenv("PX4_SITL_DIR")
+    rc, err = _cli(["--scenario", HOVER, "--with-px4"], capsys)
+    assert rc == 1 and len(err) == 1 and "set PX4_SITL_DIR" in err[0]
