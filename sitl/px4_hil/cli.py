@@ -47,6 +47,11 @@ def _load(args):
         from dataclasses import replace
 
         noise = replace(noise, gps_every=int(round(250.0 / args.gps_rate)))
+    if args.gps_drift is not None:
+        from dataclasses import replace
+
+        h, v = args.gps_drift
+        noise = replace(noise, gps_h_drift_m=h, gps_v_drift_m=v)   # HilNoise checks the values
     if args.seed is not None and args.seed < 0:
         raise ValueError(f"--seed must be >= 0, got {args.seed}")
     return sc, veh, rmap, noise
@@ -154,6 +159,8 @@ def _with_px4(args, speed, say) -> int:
             ("  horizontal / vertical peak", f"{res['hover_err_horiz_peak_m']} m / {res['hover_err_vert_peak_m']} m"),
             ("EKF2 vs truth", json.dumps(res["ekf_vs_truth"])),
             ("EKF2 test ratios", json.dumps(res["ekf2_estimator_status"])),
+            *[(f"  after {e['type']} at scenario t={e['t_s']:g} s", f"peak {e['peak_m']} m, RMS {e['rms_m']} m")
+              for e in res.get("event_peaks", [])],
             ("lockstep real-time factor", f"{s['lockstep_realtime_factor']} ({s['lockstep_s']} s simulated)"),
             ("crashed", f"{s['crashed']}" + (f" ({s['crash_reason']})" if s["crashed"] else "")),
         ]
@@ -190,6 +197,9 @@ def add_subcommand(subparsers) -> None:
     p.add_argument("--log", metavar="FILE", help="truth log CSV of the plant (50 Hz of simulated time)")
     p.add_argument("--seed", type=int, help="RNG seed (sensor noise, turbulence); default: the scenario's")
     p.add_argument("--perfect-sensors", action="store_true", help="no sensor noise (IMU, mag, baro, GPS)")
+    p.add_argument("--gps-drift", type=float, nargs=2, metavar=("H", "V"),
+                   help="1-sigma of the GPS's slowly wandering error, horizontal per axis and vertical (m; "
+                        "default 0.25 0.4, Gauss-Markov with 30 s correlation time; 0 0: white noise only)")
     p.add_argument("--gps-rate", type=float, metavar="HZ", help="HIL_GPS rate (default 10; 250/HZ must be whole)")
     p.add_argument("--airframe", metavar="FILE", help="PX4 airframe file PX4 runs with: the rotor map PX4 output "
                    "-> vehicle rotor is read from its CA_ROTORn_PX/PY/KM (default: the vehicle's own order)")

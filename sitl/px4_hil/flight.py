@@ -142,6 +142,7 @@ def fly_px4(scenario, *, vehicle=None, px4_dir=None, speed: float | None = None,
             "px4_statustext": list(dict.fromkeys(link.texts))[-20:],
         })
         result["ekf_vs_truth"] = _ekf_vs_truth(link.local_pos, tr, t_to + settle_s)
+        result["event_peaks"] = _event_peaks(scenario.events, sim, tr, target)
     finally:
         if link is not None:
             link.close()
@@ -155,6 +156,22 @@ def fly_px4(scenario, *, vehicle=None, px4_dir=None, speed: float | None = None,
     if errors:
         raise errors[0]
     return result
+
+
+def _event_peaks(events, sim, trace, target) -> list:
+    """Peak truth position error from each scenario event to the next (or the end)."""
+    if sim.timeline_start_s is None or not len(trace):
+        return []
+    origin = sim.timeline_origin_s
+    out = []
+    times = [e.t_s for e in events] + [math.inf]
+    for ev, t_next in zip(events, times[1:]):
+        sel = (trace[:, 0] >= origin + ev.t_s) & (trace[:, 0] < origin + t_next)
+        if sel.any():
+            e = np.linalg.norm(trace[sel, 1:4] - target, axis=1)
+            out.append({"t_s": ev.t_s, "type": ev.type, "peak_m": round(float(e.max()), 4),
+                        "rms_m": round(float(np.sqrt(np.mean(e ** 2))), 4)})
+    return out
 
 
 def _ekf_vs_truth(local_pos, trace, t_from: float) -> dict:

@@ -394,6 +394,7 @@ class HilSimulator:
         self._log_every = max(1, int(round(1.0 / (LOG_RATE_HZ * SAMPLE_S))))
         self._rx_buf: collections.deque = collections.deque()
         self.port = self.opt.port
+        self._inject_stats: dict = {}
         self.trace: list = []      # (t_s, N, E, D, armed) at LOG_RATE_HZ, truth
 
     # ------------------------------------------------------------------ helpers
@@ -459,6 +460,7 @@ class HilSimulator:
                     pass
         self._sock = self._server = None
         if self.inject is not None:
+            self._inject_stats = dict(self.inject.stats)
             self.inject.close()
             self.inject = None
         if self._log_fh is not None:
@@ -682,7 +684,7 @@ class HilSimulator:
             "nonfinite_controls": int(self.stats["nonfinite_controls"]),
             "clamped_controls": int(self.stats["clamped_controls"]),
             "events_applied": int(self.stats["events"]),
-            "injections": dict(self.inject.stats) if self.inject is not None else {},
+            "injections": dict(self.inject.stats) if self.inject is not None else self._inject_stats,
             "crashed": self.crash_reason is not None,
             "crash_reason": self.crash_reason,
             "rotor_map": list(self.rotor_map),
