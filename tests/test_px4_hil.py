@@ -353,3 +353,19 @@ def test_bad_arguments_and_missing_px4(tmp_path, capsys, monkeypatch):
     monkeypatch.delenv("PX4_SITL_DIR")
     rc, err = _cli(["--scenario", HOVER, "--with-px4"], capsys)
     assert rc == 1 and len(err) == 1 and "set PX4_SITL_DIR" in err[0]
+
+
+def test_same_answers_same_flight(tmp_path):
+    """Deterministic: two runs against the same (deterministic) autopilot give identical truth logs."""
+    sc = load_scenario(_scenario_file(tmp_path))
+    logs = []
+    for i in range(2):
+        log = tmp_path / f"truth{i}.csv"
+        sim = from_scenario(sc, options=HilOptions(port=0, speed=None, duration_s=1.5, log_path=str(log),
+                                                   boot_wait_s=0.5, inject_url=None, timeline_start="boot"))
+        fake = FakePx4(sim.listen(), silent=2).start()
+        sim.run()
+        fake.thread.join(10)
+        assert sim.summary()["unanswered_boot_samples"] == 2
+        logs.append(log.read_text())
+    assert logs[0] == logs[1] and len(logs[0].splitlines()) == 76

@@ -143,7 +143,7 @@ def _with_px4(args, speed, say) -> int:
     if rmap is not None and tuple(rmap) != tuple(range(veh.n_rotors)):
         raise ValueError("--with-px4 generates the airframe from the vehicle; --airframe is for an external PX4")
     res = fly_px4(sc, vehicle=veh, speed=speed, hover_s=args.duration, noise=noise, seed=args.seed,
-                  log_path=args.log, px4_log_path=args.px4_log,
+                  log_path=args.log, px4_log_path=args.px4_log, px4_workdir=args.px4_workdir,
                   inject_url=None if args.no_inject else args.inject_url,
                   timeline_delay_s=args.timeline_delay, say=say)
     if args.json:
@@ -222,6 +222,8 @@ def add_subcommand(subparsers) -> None:
                    help="also start PX4 SITL from PX4_SITL_DIR (free instance), arm, take off to the scenario's "
                         "hover altitude and hold it with PX4's own controllers; prints hover error and EKF2 status")
     p.add_argument("--px4-log", metavar="FILE", help="--with-px4: keep PX4's console output here")
+    p.add_argument("--px4-workdir", metavar="DIR", help="--with-px4: keep PX4's work directory here (rootfs with "
+                   "its parameters and the flight's ULog under rootfs/log/; default: a temporary one, removed)")
     p.add_argument("--print-airframe", choices=("env", "file"),
                    help="print the vehicle's PX4 parameters as PX4_PARAM_* lines (env) or an airframe file; exit")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")

@@ -41,8 +41,8 @@ def _hover_alt(scenario) -> float:
 
 def fly_px4(scenario, *, vehicle=None, px4_dir=None, speed: float | None = None, hover_s: float | None = None,
             settle_s: float = DEFAULT_SETTLE_S, noise=None, seed: int | None = None, log_path: str | None = None,
-            px4_log_path: str | None = None, inject_url: str | None = None, timeline_delay_s: float | None = None,
-            say=None) -> dict:
+            px4_log_path: str | None = None, px4_workdir: str | None = None, inject_url: str | None = None,
+            timeline_delay_s: float | None = None, say=None) -> dict:
     """Fly ``scenario`` with PX4's own controllers on the plant; a summary dict (see module docstring)."""
     say = say or (lambda text: None)
     build = find_px4(px4_dir)
@@ -58,7 +58,7 @@ def fly_px4(scenario, *, vehicle=None, px4_dir=None, speed: float | None = None,
     sim.listen()
     env = px4_env(veh)
     env["PX4_PARAM_MIS_TAKEOFF_ALT"] = f"{alt:g}"
-    px4 = Px4Process(build, instance=instance, env=env, log_path=px4_log_path)
+    px4 = Px4Process(build, instance=instance, env=env, log_path=px4_log_path, workdir=px4_workdir)
     errors: list = []
 
     def serve():
@@ -152,7 +152,7 @@ def fly_px4(scenario, *, vehicle=None, px4_dir=None, speed: float | None = None,
         sim.close()
         result["px4_exit_status"] = rc
         result["simulator"] = sim.summary()
-        px4.cleanup() if px4_log_path is None else None
+        px4.cleanup()   # a temporary work directory only; --px4-workdir is kept (ULog in rootfs/log/)
     if errors:
         raise errors[0]
     return result

@@ -395,6 +395,7 @@ class HilSimulator:
         self._rx_buf: collections.deque = collections.deque()
         self.port = self.opt.port
         self._inject_stats: dict = {}
+        self.wait_s = 0.0          # wall time spent waiting for PX4's answers (lockstep phase)
         self.trace: list = []      # (t_s, N, E, D, armed) at LOG_RATE_HZ, truth
 
     # ------------------------------------------------------------------ helpers
@@ -526,6 +527,8 @@ class HilSimulator:
         self.stats["samples"] += 1
         # --- wait for the answer
         answered = self._await(t_us, sent)
+        if self.engaged:
+            self.wait_s += time.monotonic() - sent
         if answered is None:
             return False
         if answered:
@@ -675,6 +678,7 @@ class HilSimulator:
                                            else self.stats["unanswered"]),
             "lockstep_s": round(engaged_sim, 3),
             "lockstep_realtime_factor": round(engaged_sim / engaged_wall, 3) if engaged_wall > 0 else None,
+            "px4_wait_fraction": round(self.wait_s / engaged_wall, 3) if engaged_wall > 0 else None,
             "answer_latency_ms_p50": float(np.percentile(lat, 50)) if lat.size else None,
             "answer_latency_ms_p99": float(np.percentile(lat, 99)) if lat.size else None,
             "px4_lockstep_flag": self.lockstep_flag,
