@@ -21,7 +21,7 @@ from sitl.dynamics import moment_map
 from sitl.px4_hil import airframe as af
 from sitl.px4_hil.messages import HilCodec
 from sitl.px4_hil.sensors import (FIELDS_BARO, FIELDS_IMU, FIELDS_MAG, HOME_ALT_M, HOME_LAT_DEG, HOME_LON_DEG,
-                                  MAG_STRENGTH_GAUSS, HilNoise, HilSensors, ned_to_geodetic)
+                                  MAG_STRENGTH_GAUSS, HilNoise, HilSensors)
 from sitl.px4_hil.simulator import HilOptions, HilSimulator, from_scenario
 
 DATA = Path(__file__).resolve().parents[1] / "pmrac_mav" / "data"

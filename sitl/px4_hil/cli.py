@@ -8,13 +8,12 @@ command started is ended by its PID before it returns.
 
 from __future__ import annotations
 
-import argparse
 import json
 import signal
 import sys
 from pathlib import Path
 
-from .simulator import DEFAULT_INJECT_URL, DEFAULT_PORT, HilError
+from .defaults import DEFAULT_INJECT_URL, DEFAULT_PORT
 
 EXIT_OK, EXIT_FAIL, EXIT_USAGE = 0, 1, 2
 BUNDLED_VEHICLE = "px4_sih_quadx.toml"
@@ -59,6 +58,8 @@ def _load(args):
 
 def cmd_px4sim(args) -> int:
     from pmrac_mav.config.schema import ConfigError
+
+    from .simulator import HilError
 
     say = (lambda text: None) if args.quiet else (lambda text: print(f"px4sim: {text}", file=sys.stderr, flush=True))
     prev = signal.getsignal(signal.SIGTERM)

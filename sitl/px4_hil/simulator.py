@@ -51,7 +51,7 @@ import socket
 import struct
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -62,11 +62,10 @@ from ..plant import Plant
 from ..timeline import TimelinePlayer
 from ..wind import wind_from_speed_dir
 from .airframe import rotor_map as default_rotor_map
+from .defaults import DEFAULT_INJECT_URL, DEFAULT_PORT  # noqa: F401  (re-exported)
 from .messages import ARMED_FLAG, LOCKSTEP_FLAG, M, HilCodec
 from .sensors import SAMPLE_PERIOD_US, HilNoise, HilSensors
 
-DEFAULT_PORT = 4560
-DEFAULT_INJECT_URL = "udpout:127.0.0.1:14570"
 BOOT_WAIT_S = 0.005
 DEFAULT_ANSWER_TIMEOUT_S = 10.0
 DEFAULT_FIRST_ANSWER_TIMEOUT_S = 120.0
