@@ -369,3 +369,33 @@ def test_same_answers_same_flight(tmp_path):
         assert sim.summary()["unanswered_boot_samples"] == 2
         logs.append(log.read_text())
     assert logs[0] == logs[1] and len(logs[0].splitlines()) == 76
+
+
+def _fake_px4_build(tmp_path, body: str) -> Path:
+    """A directory that looks like a PX4 SITL build; bin/px4 is a small Python script."""
+    import sys
+
+    build = tmp_path / "build"
+    (build / "bin").mkdir(parents=True)
+    (build / "etc" / "init.d-posix").mkdir(parents=True)
+    (build / "etc" / "init.d-posix" / "rcS").write_text("# fake\n")
+    exe = build / "bin" / "px4"
+    exe.write_text(f"#!{sys.executable}\nimport os, sys, time\n{body}\n")
+    exe.chmod(0o755)
+    return build
+
+
+@pytest.mark.parametrize("kind", ["exits", "hangs"])
+def test_with_px4_failures_end_every_process(kind, tmp_path, capsys, monkeypatch):
+    pidfile = tmp_path / "px4.pid"
+    body = (f"open({str(pidfile)!r}, 'w').write(str(os.getpid()))\n"
+            + ("print('ERROR [px4] boom', flush=True); sys.exit(3)" if kind == "exits" else "time.sleep(300)"))
+    monkeypatch.setenv("PX4_SITL_DIR", str(_fake_px4_build(tmp_path, body)))
+    rc, err = _cli(["--scenario", HOVER, "--with-px4", "--connect-timeout", "1"], capsys)
+    assert rc == 1 and len(err) == 1, err
+    assert ("PX4 exited (status 3)" in err[0] and "boom" in err[0]) if kind == "exits" else "did not connect" in err[0]
+    pid = int(pidfile.read_text())
+    with pytest.raises(ProcessLookupError):     # ended (and reaped) by px4sim
+        import os
+
+        os.kill(pid, 0)

@@ -146,7 +146,7 @@ def _with_px4(args, speed, say) -> int:
     res = fly_px4(sc, vehicle=veh, speed=speed, hover_s=args.duration, noise=noise, seed=args.seed,
                   log_path=args.log, px4_log_path=args.px4_log, px4_workdir=args.px4_workdir,
                   inject_url=None if args.no_inject else args.inject_url,
-                  timeline_delay_s=args.timeline_delay, say=say)
+                  timeline_delay_s=args.timeline_delay, connect_timeout_s=args.connect_timeout, say=say)
     if args.json:
         print(json.dumps(res, default=str), flush=True)
     else:

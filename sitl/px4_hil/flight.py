@@ -42,7 +42,7 @@ def _hover_alt(scenario) -> float:
 def fly_px4(scenario, *, vehicle=None, px4_dir=None, speed: float | None = None, hover_s: float | None = None,
             settle_s: float = DEFAULT_SETTLE_S, noise=None, seed: int | None = None, log_path: str | None = None,
             px4_log_path: str | None = None, px4_workdir: str | None = None, inject_url: str | None = None,
-            timeline_delay_s: float | None = None, say=None) -> dict:
+            timeline_delay_s: float | None = None, connect_timeout_s: float = 60.0, say=None) -> dict:
     """Fly ``scenario`` with PX4's own controllers on the plant; a summary dict (see module docstring)."""
     say = say or (lambda text: None)
     build = find_px4(px4_dir)
@@ -53,7 +53,7 @@ def fly_px4(scenario, *, vehicle=None, px4_dir=None, speed: float | None = None,
     hover = float(hover_s) if hover_s is not None else float(scenario.duration_s)
     instance = free_instance()
     opt = HilOptions(port=4560 + instance, speed=speed, log_path=log_path, inject_url=inject_url,
-                     timeline_start="arm", timeline_delay_s=delay, connect_timeout_s=60.0)
+                     timeline_start="arm", timeline_delay_s=delay, connect_timeout_s=connect_timeout_s)
     sim = from_scenario(scenario, vehicle=veh, seed=seed, noise=noise, options=opt, log=say)
     sim.listen()
     env = px4_env(veh)
@@ -78,7 +78,8 @@ def fly_px4(scenario, *, vehicle=None, px4_dir=None, speed: float | None = None,
         px4.start()
         say(f"PX4 instance {instance} started (pid {px4.proc.pid}), simulator on 127.0.0.1:{opt.port}")
         link = Px4Link(px4.offboard_port)
-        _wait(lambda: link.pump(0.2) or link.target is not None, HEARTBEAT_TIMEOUT_S, px4, sim, errors,
+        _wait(lambda: link.pump(0.2) or link.target is not None, max(connect_timeout_s, HEARTBEAT_TIMEOUT_S),
+              px4, sim, errors,
               "no PX4 heartbeat on its offboard port")
         link.heartbeat()
         M = link.M
