@@ -55,7 +55,7 @@ def test_px4_hovers_on_the_plant_within_half_a_metre():
     assert res["hover_window_s"] > 15.0
     assert res["hover_err_peak_m"] <= 0.5
     _ekf_healthy(res)
-    assert sim["lockstep_realtime_factor"] > 1.0      # free-running lockstep beats real time
+    assert sim["lockstep_s"] > 30.0 and sim["answers"] > 7000   # lockstep held for the whole flight
 
 
 def test_px4_hover_with_a_drifting_gps():

@@ -141,6 +141,8 @@ def _with_px4(args, speed, say) -> int:
     from .flight import fly_px4
 
     sc, veh, rmap, noise = _load(args)
+    if args.duration is not None and not args.duration > 0.0:
+        raise ValueError(f"--duration must be > 0 s, got {args.duration:g}")
     if rmap is not None and tuple(rmap) != tuple(range(veh.n_rotors)):
         raise ValueError("--with-px4 generates the airframe from the vehicle; --airframe is for an external PX4")
     res = fly_px4(sc, vehicle=veh, speed=speed, hover_s=args.duration, noise=noise, seed=args.seed,
