@@ -399,3 +399,36 @@ def test_with_px4_failures_end_every_process(kind, tmp_path, capsys, monkeypatch
         import os
 
         os.kill(pid, 0)
+
+
+def test_sigterm_ends_cleanly_with_the_truth_log(tmp_path):
+    import signal
+    import subprocess
+    import sys
+
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    log = tmp_path / "truth.csv"
+    proc = subprocess.Popen([sys.executable, "-m", "pmrac_mav.cli", "px4sim", "--scenario", HOVER, "--px4-port",
+                             str(port), "--speed", "1", "--no-inject", "--log", str(log)],
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        fake = FakePx4(port).start()
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 60 and len(fake.sensor_times) < 150:
+            time.sleep(0.05)
+        assert len(fake.sensor_times) >= 150
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    fake.thread.join(10)
+    assert proc.returncode == 130
+    assert err.strip().splitlines()[-1] == "pmrac-mav px4sim: interrupted"
+    assert "lockstep" in err and "Traceback" not in err
+    rows = log.read_text().splitlines()
+    assert rows[0].startswith("t_s,px4_time_us,armed") and len(rows) > 10
