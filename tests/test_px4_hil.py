@@ -347,6 +347,8 @@ def test_bad_arguments_and_missing_px4(tmp_path, capsys, monkeypatch):
     bad.write_text("duration_s = 'x'\n")
     rc, err = _cli(["--scenario", str(bad)], capsys)
     assert rc == 2 and len(err) == 1
+    rc, err = _cli(["--scenario", HOVER, "--log", str(tmp_path / "no" / "such" / "dir.csv")], capsys)
+    assert rc == 2 and len(err) == 1 and "does not exist" in err[0]
     monkeypatch.setenv("PX4_SITL_DIR", str(tmp_path / "nowhere"))
     rc, err = _cli(["--scenario", HOVER, "--with-px4"], capsys)
     assert rc == 1 and len(err) == 1 and "PX4 not found at PX4_SITL_DIR" in err[0]

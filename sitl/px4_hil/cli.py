@@ -24,6 +24,19 @@ def _err(text: str, code: int) -> int:
     return code
 
 
+def _check_out(path, what: str) -> None:
+    """An output file must be creatable before anything starts (bad input: exit 2)."""
+    if path is None:
+        return
+    import os
+
+    d = Path(path).expanduser().resolve().parent
+    if not d.is_dir():
+        raise ValueError(f"{what} {path}: directory {d} does not exist")
+    if not os.access(d, os.W_OK) or (Path(path).exists() and not os.access(path, os.W_OK)):
+        raise ValueError(f"{what} {path}: not writable")
+
+
 def _load(args):
     from pmrac_mav.config.scenario import load_scenario
     from pmrac_mav.config.vehicle import load_vehicle
@@ -31,6 +44,8 @@ def _load(args):
     from .airframe import read_airframe, rotor_map
     from .sensors import HilNoise
 
+    _check_out(args.log, "--log")
+    _check_out(args.px4_log, "--px4-log")
     sc = load_scenario(args.scenario)
     veh = load_vehicle(args.vehicle) if args.vehicle else sc.vehicle
     rmap = None
