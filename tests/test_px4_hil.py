@@ -6,6 +6,7 @@ from __future__ import annotations
 import csv
 import math
 import socket
+import struct
 import threading
 import time
 from pathlib import Path
@@ -133,9 +134,10 @@ class FakePx4:
     ``silent`` ones with HIL_ACTUATOR_CONTROLS (armed, hover thrust + altitude PD on the barometer)."""
 
     def __init__(self, port: int, *, silent: int = 12, alt_ref_m: float = 1.0, stop_after: int | None = None,
-                 nan_at: tuple = (), garbage: bool = False):
+                 nan_at: tuple = (), garbage: bool = False, pause_at: int | None = None):
         self.port, self.silent, self.alt_ref = port, silent, alt_ref_m
         self.stop_after, self.nan_at, self.garbage = stop_after, set(nan_at), garbage
+        self.pause_at, self.paused, self.resume = pause_at, threading.Event(), threading.Event()
         self.sensor_times: list[int] = []
         self.fields: list[int] = []
         self.gps_at: list[int] = []
@@ -194,6 +196,9 @@ class FakePx4:
                             continue
                         if self.stop_after is not None and n > self.stop_after:
                             continue
+                        if n == self.pause_at:
+                            self.paused.set()
+                            self.resume.wait(30)
                         u = self.hover + 0.15 * (self.alt_ref - self._alt) + 0.15 * self._vd
                         u = min(max(u, 0.0), 1.0)
                         c = [math.nan if n in self.nan_at else u] + [u] * 3
@@ -230,17 +235,26 @@ def test_lockstep_against_a_fake_px4_rises_holds_and_injects(tmp_path):
     gcs.bind(("127.0.0.1", 0))
     gcs.settimeout(0.01)
     log = tmp_path / "truth.csv"
-    opt = HilOptions(port=0, speed=None, duration_s=4.0, log_path=str(log), boot_wait_s=0.02,
+    opt = HilOptions(port=0, speed=None, duration_s=6.0, log_path=str(log), boot_wait_s=0.02,
                      inject_url=f"udpout:127.0.0.1:{gcs.getsockname()[1]}", timeline_start="boot")
     sim = from_scenario(sc, options=opt)
     port = sim.listen()
-    fake = FakePx4(port, nan_at=(300, 301)).start()
+    fake = FakePx4(port, nan_at=(300, 301), pause_at=876).start()
     run = threading.Thread(target=sim.run, daemon=True)
     run.start()
-    # live injection while it flies: SIM_MOT1_EFF = 0.9 over the plant's own port
+    # live injection while it flies, over the plant's own port: the fake PX4 holds sample 875 (t = 3.5 s)
+    # until the PARAM_SETs are on their way, so they land at a known instant (lockstep: the plant waits)
     gm = M.MAVLink(None, srcSystem=255, srcComponent=190)
-    peer, got_value, sent, t0 = None, None, False, time.monotonic()
-    while time.monotonic() - t0 < 30 and got_value is None and run.is_alive():
+    peer, values, t0 = None, {}, time.monotonic()
+    while time.monotonic() - t0 < 30 and len(values) < 2 and run.is_alive():
+        if peer is not None and fake.paused.is_set() and not fake.resume.is_set():
+            # all four motors at 0.9 (SIM_ENGINE_FAIL mask, INT32 bytewise as PX4): thrust stays symmetric
+            gcs.sendto(M.MAVLink_param_set_message(1, 1, b"SIM_ENGINE_MUL", 0.9, M.MAV_PARAM_TYPE_REAL32)
+                       .pack(gm), peer)
+            gcs.sendto(M.MAVLink_param_set_message(1, 1, b"SIM_ENGINE_FAIL", struct.unpack("<f", struct.pack(
+                "<i", 15))[0], M.MAV_PARAM_TYPE_INT32).pack(gm), peer)
+            time.sleep(0.05)
+            fake.resume.set()
         try:
             data, addr = gcs.recvfrom(4096)
         except socket.timeout:
@@ -249,24 +263,23 @@ def test_lockstep_against_a_fake_px4_rises_holds_and_injects(tmp_path):
             if m.get_type() == "HEARTBEAT":
                 assert m.autopilot == M.MAV_AUTOPILOT_PX4
                 peer = addr
-            if peer is not None and sim.t_s > 3.7 and not sent:   # late: the fake PX4 has no attitude control
-                sent = True
-                gcs.sendto(M.MAVLink_param_set_message(1, 1, b"SIM_MOT1_EFF", 0.9, M.MAV_PARAM_TYPE_REAL32)
-                           .pack(gm), peer)
-            elif m.get_type() == "PARAM_VALUE" and m.param_id == "SIM_MOT1_EFF":
-                got_value = m.param_value
+            elif m.get_type() == "PARAM_VALUE":
+                values[m.param_id] = m.param_value
+    fake.resume.set()
     run.join(60)
     gcs.close()
     assert not run.is_alive()
     fake.thread.join(10)
     assert fake.error is None
     s = sim.summary()
-    assert got_value == pytest.approx(0.9)
-    assert sim.plant.efficiency[0] == pytest.approx(0.9)
+    assert values["SIM_ENGINE_MUL"] == pytest.approx(0.9)
+    assert struct.unpack("<i", struct.pack("<f", values["SIM_ENGINE_FAIL"]))[0] == 15
+    assert sim.plant.efficiency == pytest.approx([0.9] * 4)
+    assert s["injections"]["param_set"] == 2
     # PX4's clock: starts at 4000 us, exactly +4000 per sample
     t = np.array(fake.sensor_times)
     assert t[0] == 4000 and np.all(np.diff(t) == 4000)
-    assert len(t) == s["samples"] == 1000
+    assert len(t) == s["samples"] == 1500
     # lockstep: once answered, every sample was answered before the plant stepped
     assert s["unanswered_boot_samples"] >= 12
     assert s["answers"] == s["samples"] - s["unanswered_boot_samples"]
@@ -276,17 +289,21 @@ def test_lockstep_against_a_fake_px4_rises_holds_and_injects(tmp_path):
     f = np.array(fake.fields)
     assert np.all(((f & FIELDS_MAG) == FIELDS_MAG) == (np.arange(len(f)) % 2 == 0))
     assert np.all(((f & FIELDS_BARO) == FIELDS_BARO) == (np.arange(len(f)) % 5 == 0))
-    assert fake.state_n == 200
+    assert fake.state_n == 300
     # the vehicle rose to the fake's 1 m and held it (truth log)
     rows = list(csv.DictReader(log.open()))
     d = np.array([float(r["pos_d_m"]) for r in rows])
     tt = np.array([float(r["t_s"]) for r in rows])
     assert d.min() < -0.6
-    assert np.all(np.abs(d[tt > 3.0] + 1.0) < 0.35)
+    assert np.all(np.abs(d[(tt > 3.0) & (tt <= 3.5)] + 1.0) < 0.25)
+    # after all four efficiencies drop to 0.9 the fake's P-only altitude loop sags (about 0.33 m)
+    assert np.all((d[tt > 5.0] > -1.0) & (d[tt > 5.0] < -0.5)) and d[-1] > d[tt <= 3.5][-1] + 0.15
     # the scenario timeline acted on the plant: 2 m/s wind towards East from t = 1 s
     we = np.array([float(r["wind_e_m_s"]) for r in rows])
     assert np.all(we[tt < 0.99] == 0.0) and np.all(we[tt > 1.01] == pytest.approx(2.0))
-    assert float(rows[-1]["pos_e_m"]) > 0.5 and float(rows[-1]["lambda_1"]) == pytest.approx(0.9)
+    assert float(rows[-1]["pos_e_m"]) > 0.5
+    lam = np.array([[float(r[f"lambda_{i}"]) for i in range(1, 5)] for r in rows])
+    assert np.all(lam[tt <= 3.5] == 1.0) and np.all(lam[tt > 3.51] == pytest.approx(0.9))
 
 
 def test_controls_reach_vehicle_rotors_through_the_map():
