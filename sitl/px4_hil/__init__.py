@@ -13,5 +13,7 @@ sample with ``HIL_ACTUATOR_CONTROLS`` and the plant steps only then.
 - :mod:`.simulator` — the lockstep loop, timeline, truth log, injection port.
 - :mod:`.px4` — starting/stopping a PX4 SITL build on the plant, and a small
   MAVLink client (arm, take-off, EKF2 status) for PX4-flown checks.
-- :mod:`.cli` — ``pmrac-mav px4sim``.
+- :mod:`.flight` — one flight of real PX4 on the plant with PX4's own
+  controllers: hover error, EKF2 health, real-time factor.
+- :mod:`.defaults` — ports; :mod:`.cli` — ``pmrac-mav px4sim``.
 """

@@ -92,8 +92,8 @@ def fly_px4(scenario, *, vehicle=None, px4_dir=None, speed: float | None = None,
         while not armed:
             _check(px4, sim, errors)
             if time.monotonic() - wall_arm0 > ARM_TIMEOUT_S:
-                raise HilError(f"PX4 refused to arm for {ARM_TIMEOUT_S:g} s: "
-                               + "; ".join(dict.fromkeys(link.texts[-5:])) or "no reason given")
+                reasons = "; ".join(t.strip() for t in dict.fromkeys(link.texts[-5:]))
+                raise HilError(f"PX4 refused to arm for {ARM_TIMEOUT_S:g} s: {reasons or 'no reason given'}")
             if time.monotonic() - last_hb > 1.0:
                 link.heartbeat()
                 last_hb = time.monotonic()
