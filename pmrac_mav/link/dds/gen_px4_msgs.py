@@ -73,6 +73,21 @@ def parse_msg(path: Path) -> tuple[list[tuple[str, int | None, str]], dict[str, 
     return fields, consts
 
 
+_SIZES = {"bool": 1, "byte": 1, "char": 1, "int8": 1, "uint8": 1, "int16": 2, "uint16": 2, "int32": 4,
+          "uint32": 4, "int64": 8, "uint64": 8, "float32": 4, "float64": 8}
+
+
+def ucdr_size(fields) -> int:
+    """Serialised size as PX4's ``Tools/msg/templates/ucdr/msg.h.em`` computes it (each field
+    aligned to its element size, at most 8)."""
+    offset = 0
+    for typ, length, _ in fields:
+        size = _SIZES[typ]
+        offset += (size - offset % size) & (size - 1)
+        offset += size * (length or 1)
+    return offset
+
+
 def find_msg(px4: Path, name: str) -> Path:
     for p in (px4 / "msg" / "versioned" / f"{name}.msg", px4 / "msg" / f"{name}.msg"):
         if p.is_file():
@@ -141,7 +156,8 @@ def generate(px4: Path) -> str:
                   f'class {name}(IdlStruct, typename="px4_msgs::msg::dds_::{name}_"):',
                   f'    """{path.relative_to(px4)} (MESSAGE_VERSION {version})."""',
                   "",
-                  f"    MESSAGE_VERSION = {version}"]
+                  f"    MESSAGE_VERSION = {version}",
+                  f"    UCDR_SIZE = {ucdr_size(fields)}  # bytes PX4's Micro-CDR serialiser writes (XCDR1)"]
         for k, v in consts.items():
             lines.append(f"    {k} = {v}")
         lines.append("")

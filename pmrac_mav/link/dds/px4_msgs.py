@@ -20,6 +20,7 @@ class VehicleOdometry(IdlStruct, typename="px4_msgs::msg::dds_::VehicleOdometry_
     """msg/versioned/VehicleOdometry.msg (MESSAGE_VERSION 0)."""
 
     MESSAGE_VERSION = 0
+    UCDR_SIZE = 114  # bytes PX4's Micro-CDR serialiser writes (XCDR1)
     POSE_FRAME_UNKNOWN = 0
     POSE_FRAME_NED = 1
     POSE_FRAME_FRD = 2
@@ -47,6 +48,7 @@ class VehicleAttitude(IdlStruct, typename="px4_msgs::msg::dds_::VehicleAttitude_
     """msg/versioned/VehicleAttitude.msg (MESSAGE_VERSION 0)."""
 
     MESSAGE_VERSION = 0
+    UCDR_SIZE = 49  # bytes PX4's Micro-CDR serialiser writes (XCDR1)
 
     timestamp: types.uint64 = 0
     timestamp_sample: types.uint64 = 0
@@ -59,6 +61,7 @@ class SensorCombined(IdlStruct, typename="px4_msgs::msg::dds_::SensorCombined_")
     """msg/SensorCombined.msg (MESSAGE_VERSION 0)."""
 
     MESSAGE_VERSION = 0
+    UCDR_SIZE = 48  # bytes PX4's Micro-CDR serialiser writes (XCDR1)
     RELATIVE_TIMESTAMP_INVALID = 2147483647
     CLIPPING_X = 1
     CLIPPING_Y = 2
@@ -80,6 +83,7 @@ class VehicleStatus(IdlStruct, typename="px4_msgs::msg::dds_::VehicleStatus_"):
     """msg/versioned/VehicleStatus.msg (MESSAGE_VERSION 2)."""
 
     MESSAGE_VERSION = 2
+    UCDR_SIZE = 81  # bytes PX4's Micro-CDR serialiser writes (XCDR1)
     ARMING_STATE_DISARMED = 1
     ARMING_STATE_ARMED = 2
     ARM_DISARM_REASON_STICK_GESTURE = 1
@@ -190,6 +194,7 @@ class VehicleLandDetected(IdlStruct, typename="px4_msgs::msg::dds_::VehicleLandD
     """msg/versioned/VehicleLandDetected.msg (MESSAGE_VERSION 0)."""
 
     MESSAGE_VERSION = 0
+    UCDR_SIZE = 20  # bytes PX4's Micro-CDR serialiser writes (XCDR1)
 
     timestamp: types.uint64 = 0
     freefall: bool = False
@@ -210,6 +215,7 @@ class VehicleCommandAck(IdlStruct, typename="px4_msgs::msg::dds_::VehicleCommand
     """msg/versioned/VehicleCommandAck.msg (MESSAGE_VERSION 1)."""
 
     MESSAGE_VERSION = 1
+    UCDR_SIZE = 25  # bytes PX4's Micro-CDR serialiser writes (XCDR1)
     ORB_QUEUE_LENGTH = 8
     VEHICLE_CMD_RESULT_ACCEPTED = 0
     VEHICLE_CMD_RESULT_TEMPORARILY_REJECTED = 1
@@ -242,6 +248,7 @@ class VehicleLocalPosition(IdlStruct, typename="px4_msgs::msg::dds_::VehicleLoca
     """msg/versioned/VehicleLocalPosition.msg (MESSAGE_VERSION 1)."""
 
     MESSAGE_VERSION = 1
+    UCDR_SIZE = 216  # bytes PX4's Micro-CDR serialiser writes (XCDR1)
     DIST_BOTTOM_SENSOR_NONE = 0
     DIST_BOTTOM_SENSOR_RANGE = 1
     DIST_BOTTOM_SENSOR_FLOW = 2
@@ -305,6 +312,7 @@ class VehicleAngularVelocity(IdlStruct, typename="px4_msgs::msg::dds_::VehicleAn
     """msg/versioned/VehicleAngularVelocity.msg (MESSAGE_VERSION 0)."""
 
     MESSAGE_VERSION = 0
+    UCDR_SIZE = 40  # bytes PX4's Micro-CDR serialiser writes (XCDR1)
 
     timestamp: types.uint64 = 0
     timestamp_sample: types.uint64 = 0
@@ -316,6 +324,7 @@ class TimesyncStatus(IdlStruct, typename="px4_msgs::msg::dds_::TimesyncStatus_")
     """msg/TimesyncStatus.msg (MESSAGE_VERSION 0)."""
 
     MESSAGE_VERSION = 0
+    UCDR_SIZE = 44  # bytes PX4's Micro-CDR serialiser writes (XCDR1)
     SOURCE_PROTOCOL_UNKNOWN = 0
     SOURCE_PROTOCOL_MAVLINK = 1
     SOURCE_PROTOCOL_DDS = 2
@@ -332,6 +341,7 @@ class VehicleControlMode(IdlStruct, typename="px4_msgs::msg::dds_::VehicleContro
     """msg/versioned/VehicleControlMode.msg (MESSAGE_VERSION 0)."""
 
     MESSAGE_VERSION = 0
+    UCDR_SIZE = 23  # bytes PX4's Micro-CDR serialiser writes (XCDR1)
 
     timestamp: types.uint64 = 0
     flag_armed: bool = False
@@ -355,6 +365,7 @@ class OffboardControlMode(IdlStruct, typename="px4_msgs::msg::dds_::OffboardCont
     """msg/OffboardControlMode.msg (MESSAGE_VERSION 0)."""
 
     MESSAGE_VERSION = 0
+    UCDR_SIZE = 15  # bytes PX4's Micro-CDR serialiser writes (XCDR1)
 
     timestamp: types.uint64 = 0
     position: bool = False
@@ -370,6 +381,7 @@ class ActuatorMotors(IdlStruct, typename="px4_msgs::msg::dds_::ActuatorMotors_")
     """msg/versioned/ActuatorMotors.msg (MESSAGE_VERSION 0)."""
 
     MESSAGE_VERSION = 0
+    UCDR_SIZE = 68  # bytes PX4's Micro-CDR serialiser writes (XCDR1)
     ACTUATOR_FUNCTION_MOTOR1 = 101
     NUM_CONTROLS = 12
 
@@ -383,6 +395,7 @@ class VehicleCommand(IdlStruct, typename="px4_msgs::msg::dds_::VehicleCommand_")
     """msg/versioned/VehicleCommand.msg (MESSAGE_VERSION 0)."""
 
     MESSAGE_VERSION = 0
+    UCDR_SIZE = 56  # bytes PX4's Micro-CDR serialiser writes (XCDR1)
     VEHICLE_CMD_CUSTOM_0 = 0
     VEHICLE_CMD_CUSTOM_1 = 1
     VEHICLE_CMD_CUSTOM_2 = 2
@@ -566,6 +579,7 @@ class VehicleThrustSetpoint(IdlStruct, typename="px4_msgs::msg::dds_::VehicleThr
     """msg/VehicleThrustSetpoint.msg (MESSAGE_VERSION 0)."""
 
     MESSAGE_VERSION = 0
+    UCDR_SIZE = 28  # bytes PX4's Micro-CDR serialiser writes (XCDR1)
 
     timestamp: types.uint64 = 0
     timestamp_sample: types.uint64 = 0
@@ -576,6 +590,7 @@ class VehicleTorqueSetpoint(IdlStruct, typename="px4_msgs::msg::dds_::VehicleTor
     """msg/VehicleTorqueSetpoint.msg (MESSAGE_VERSION 0)."""
 
     MESSAGE_VERSION = 0
+    UCDR_SIZE = 28  # bytes PX4's Micro-CDR serialiser writes (XCDR1)
 
     timestamp: types.uint64 = 0
     timestamp_sample: types.uint64 = 0
@@ -586,6 +601,7 @@ class VehicleRatesSetpoint(IdlStruct, typename="px4_msgs::msg::dds_::VehicleRate
     """msg/versioned/VehicleRatesSetpoint.msg (MESSAGE_VERSION 0)."""
 
     MESSAGE_VERSION = 0
+    UCDR_SIZE = 33  # bytes PX4's Micro-CDR serialiser writes (XCDR1)
 
     timestamp: types.uint64 = 0
     roll: types.float32 = 0.0
