@@ -35,11 +35,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-HOME_LAT_DEG = 47.397742
-HOME_LON_DEG = 8.545594
-HOME_ALT_M = 488.0
-"""Fixed home (PX4 SITL's default, Zurich) = the plant's NED origin."""
-EARTH_RADIUS_M = 6371000.0
+from ..streams import EARTH_RADIUS_M, HOME_ALT_M, HOME_LAT_DEG, HOME_LON_DEG  # noqa: F401  (the one home)
 
 MAG_DECLINATION_DEG = 3.406
 MAG_INCLINATION_DEG = 63.157
