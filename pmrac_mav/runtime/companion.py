@@ -100,6 +100,7 @@ from .commands import (  # noqa: F401 - re-exported: the runtime's typed errors
     CommandFailed, CommandSender, CommandTimeout, CompanionError, ConnectionTimeout, LinkLost, Pending,
 )
 from .companion_log import CompanionLog  # noqa: F401 - re-exported
+from .telemetry import INVALID, NEW, RESET, SampleGate
 from .config import (  # noqa: F401 - re-exported defaults
     DEFAULT_ATTITUDE_TIMEOUT_S, DEFAULT_COMMAND_RETRIES, DEFAULT_COMMAND_TIMEOUT_S, DEFAULT_CONNECT_TIMEOUT_S,
     DEFAULT_ESTIMATES_HZ, DEFAULT_HEARTBEAT_TIMEOUT_S, DEFAULT_HOVER_ALT_M, DEFAULT_INNER_HZ, DEFAULT_OUTER_HZ,
@@ -108,8 +109,6 @@ from .config import (  # noqa: F401 - re-exported defaults
 )
 
 TICK_S = 0.02
-CLOCK_JUMP_S = 1.0
-"""A sample this far behind the last accepted one is not a reordering: an outlier or a clock reset."""
 WARN_EVERY_S = 5.0
 """At most one warning of a kind per this much wall time (the rest are counted)."""
 
@@ -259,26 +258,6 @@ class _Warnings:
         self.say(f"{prefix}{text}" + (f" ({n} more like it suppressed)" if n else ""))
 
 
-class _ClockEvidence:
-    """Samples more than :data:`CLOCK_JUMP_S` behind the last accepted one, in a row."""
-
-    __slots__ = ("times",)
-
-    def __init__(self):
-        self.times: list[float] = []
-
-    def add(self, t: float) -> int:
-        """Count ``t`` as evidence; the chain restarts if it is not newer than the previous one."""
-        if self.times and t <= self.times[-1]:
-            self.times = []
-        self.times.append(t)
-        return len(self.times)
-
-    def clear(self) -> None:
-        if self.times:
-            self.times = []
-
-
 # --------------------------------------------------------------------------- the core
 class CompanionCore:
     """Synchronous, I/O-free companion logic (see module docstring).
@@ -323,15 +302,12 @@ class CompanionCore:
         self._retry_mode_at: float | None = None
         self._mode_tries = 0
         # telemetry
-        self._t_att: float | None = None          # last accepted attitude sample time (s)
-        self._t_pos: float | None = None
+        self.gate = SampleGate(self.cfg, self.counters, self._warn, self.say)
         self._t_first: float | None = None
         self._t_answered: float | None = None      # last attitude sample answered (s)
         self._wall_answered: float | None = None
         self._wall_att: float | None = None
         self._wall_pos: float | None = None
-        self._att_jumps = _ClockEvidence()
-        self._pos_jumps = _ClockEvidence()
         self._q = np.array([1.0, 0.0, 0.0, 0.0])
         self._w = np.zeros(3)
         self._pos = np.zeros(3)
@@ -393,7 +369,7 @@ class CompanionCore:
 
     @property
     def latest_time_s(self) -> float | None:
-        return self._t_att
+        return self.gate.t_att
 
     def _set_frozen(self, reason: str, on: bool) -> None:
         before = bool(self._frozen_by)
@@ -441,7 +417,7 @@ class CompanionCore:
               and pend.tries < self.cfg.command_retries):
             # PX4 refuses OFFBOARD until it has seen the stream long enough: stream on, ask again
             self.counters["offboard_denied"] += 1
-            self._retry_mode_at = (self._t_att or 0.0) + 0.5
+            self._retry_mode_at = (self.gate.t_att or 0.0) + 0.5
             self._mode_tries = pend.tries
         else:
             self._fail(CommandFailed(cmd, result))
@@ -545,61 +521,13 @@ class CompanionCore:
             self._to(Phase.STREAMING, "streams configured; streaming setpoints")
 
     # ------------------------------------------------------------------ telemetry
-    def _valid_attitude(self, s: AttitudeSample) -> bool:
-        q1, q2, q3, q4 = s.q
-        w1, w2, w3 = s.omega
-        if not math.isfinite(q1 + q2 + q3 + q4 + w1 + w2 + w3):  # NaN/inf propagate through the sum
-            self.counters["rejected_nonfinite"] += 1
-            return False
-        n = math.sqrt(q1 * q1 + q2 * q2 + q3 * q3 + q4 * q4)
-        lim = self.cfg.max_rate_rad_s
-        if abs(n - 1.0) > 0.1 or abs(w1) > lim or abs(w2) > lim or abs(w3) > lim:
-            self.counters["rejected_range"] += 1
-            return False
-        return True
-
-    def _valid_position(self, s: PositionSample) -> bool:
-        vals = (*s.pos, *s.vel)
-        if not math.isfinite(sum(vals)):
-            self.counters["rejected_nonfinite"] += 1
-            return False
-        lim_p, lim_v = self.cfg.max_pos_m, self.cfg.max_vel_m_s
-        if any(abs(c) > lim_p for c in s.pos) or any(abs(c) > lim_v for c in s.vel):
-            self.counters["rejected_range"] += 1
-            return False
-        return True
-
-    def _clock_check(self, t: float, last: float | None, evidence: _ClockEvidence, what: str,
-                     wall: float) -> str:
-        """'new' (in sequence), 'old' (duplicate/reordered: drop), 'outlier' (drop) or 'reset'."""
-        if last is None or t > last:
-            evidence.clear()
-            return "new"
-        if t > last - CLOCK_JUMP_S:
-            self.counters[f"{what}_old"] += 1
-            return "old"
-        n = evidence.add(t)
-        if n < self.cfg.clock_reset_samples:
-            self.counters["time_outliers"] += 1
-            self._warn("time_outlier", f"dropped {what} sample {last - t:.1f} s behind the autopilot clock", wall)
-            return "outlier"
-        evidence.clear()
-        self.counters["time_resets"] += 1
-        self.say(f"warning: autopilot time jumped back {last - t:.1f} s for {n} samples in a row (reboot?)")
-        self._t_att = self._t_pos = None
-        self._att_jumps.clear()
-        self._pos_jumps.clear()
-        if self.flying:
-            self._enter_safety_hold("autopilot clock reset", wall)
-        return "reset"
-
     def _on_position(self, s: PositionSample, wall: float) -> None:
         t = s.t_us / 1e6
-        if not self._valid_position(s):
-            return  # a rejected sample moves neither the clock nor the staleness timers
-        if self._clock_check(t, self._t_pos, self._pos_jumps, "pos", wall) in ("old", "outlier"):
-            return
-        self._t_pos = t
+        verdict = self.gate.position(s.pos, s.vel, t, wall)
+        if verdict is RESET:
+            self._clock_reset(wall)
+        elif verdict is not NEW:
+            return  # rejected, old or an outlier: moves neither the clock nor the staleness timers
         self._wall_pos = wall
         self._pos[:] = s.pos
         self._vel[:] = s.vel
@@ -612,6 +540,12 @@ class CompanionCore:
             p, _, _, _ = self._traj.at(self._traj.takeoff_s)
             self.say(f"flying: climb to {np.round(p, 2).tolist()} (NED, m) in {self._traj.takeoff_s:g} s")
         self._pos_pending = True  # the outer loop runs at the next attitude sample, with its attitude
+
+    def _clock_reset(self, wall: float) -> None:
+        """The autopilot rebooted: start over on its new clock; in flight the vehicle state is no longer
+        trusted (safety hold)."""
+        if self.flying:
+            self._enter_safety_hold("autopilot clock reset", wall)
 
     def _outer(self, t: float) -> None:
         """The position loop on the latest position sample (time ``t``) and the latest attitude."""
@@ -627,14 +561,16 @@ class CompanionCore:
         t = s.t_us / 1e6
         if self.phase in _NO_SAMPLES:
             return
-        if not self._valid_attitude(s):
+        verdict = self.gate.attitude(s.q, s.omega, t, wall)
+        if verdict is INVALID:
             # keep the stream (and a lockstep peer) going with the previous command: once per sample time
             if self._t_answered is None or t > self._t_answered:
                 self._answer(s.t_us, self._cmd_sent, t, wall)
             return
-        if self._clock_check(t, self._t_att, self._att_jumps, "att", wall) in ("old", "outlier"):
+        if verdict is RESET:
+            self._clock_reset(wall)
+        elif verdict is not NEW:
             return
-        self._t_att = t
         self._wall_att = wall
         if self._t_first is None:
             self._t_first = t
@@ -646,7 +582,7 @@ class CompanionCore:
         if self.error is not None or self.done_reason is not None or self.phase in _NO_SETPOINTS:
             return  # no more motor commands
         if self.flying:
-            t_pos = self._t_pos if self._t_pos is not None else self._t_fly
+            t_pos = self.gate.t_pos if self.gate.t_pos is not None else self._t_fly
             if t - t_pos > self.cfg.position_timeout_s:
                 self._enter_safety_hold(f"position {t - t_pos:.3f} s older than attitude", wall)
                 return
@@ -656,7 +592,7 @@ class CompanionCore:
             self.ctrl.set_landed(self.ap_landed)
             if self._pos_pending and self._traj is not None:
                 self._pos_pending = False
-                self._outer(self._t_pos)
+                self._outer(self.gate.t_pos)
         if self.flying and self._outer_done:
             _, cmd = self.ctrl.update_inner(t, self._q, self._w)
             self._cmd[:] = cmd
@@ -777,10 +713,10 @@ class CompanionCore:
         self.ctrl.freeze_adaptation(False)
         self._outer_done = False
         self._pos_pending = False
-        self._t_fly = self._t_att if self._t_att is not None else 0.0
+        self._t_fly = self.gate.t_att if self.gate.t_att is not None else 0.0
         # reference time zero: the next position sample (the first instant answered armed, which
         # the SITL also takes as scenario t = 0); provisionally the last attitude sample
-        self._t0 = self._t_att if self._t_att is not None else 0.0
+        self._t0 = self.gate.t_att if self.gate.t_att is not None else 0.0
         self._t0_pending = True
         self._traj = None
         if self._wall_pos is None:
@@ -798,7 +734,7 @@ class CompanionCore:
         initial = InitialConfig(position_ned_m=here, yaw_deg=math.degrees(yaw), on_ground=True)
         self._traj = Trajectory.from_config(ref, initial)
         if t0 is None:
-            t0 = self._t_att if self._t_att is not None else 0.0
+            t0 = self.gate.t_att if self.gate.t_att is not None else 0.0
         self._t0 = t0
 
     def _publish_estimates(self, t_us: int) -> None:
@@ -877,10 +813,10 @@ class CompanionCore:
                "hold_reason": self.hold_reason, "counters": Counter(self.counters), "output": self.cfg.output,
                "layers": layers_for(self.cfg.output)}
         if self._t_first is not None:
-            out.update(sim_span_s=self._t_att - self._t_first if self._t_att is not None else 0.0,
+            out.update(sim_span_s=self.gate.t_att - self._t_first if self.gate.t_att is not None else 0.0,
                        wall_span_s=(self._wall_att or self._wall_first) - self._wall_first)
-        if self.flew and self._wall_t0 is not None and self._t_att is not None:
-            out.update(flight_sim_s=self._t_att - self._t0, flight_wall_s=self._wall_att - self._wall_t0,
+        if self.flew and self._wall_t0 is not None and self.gate.t_att is not None:
+            out.update(flight_sim_s=self.gate.t_att - self._t0, flight_wall_s=self._wall_att - self._wall_t0,
                        t0_s=self._t0)
         if self.flew:
             try:
