@@ -453,6 +453,9 @@ class MavlinkVehicle:
     # ------------------------------------------------------------------ messages in
     def _handle(self, msg, link, wall: float) -> None:
         kind = msg.get_type()
+        if msg.get_srcSystem() == self.opt.system_id and msg.get_srcComponent() == self.opt.component_id:
+            self.stats["rx_own_id_dropped"] += 1  # our own frames coming back (a loop or a replay)
+            return
         self.stats["rx_" + kind] += 1
         self.rx_by_system[msg.get_srcSystem()] += 1
         handler = getattr(self, "_on_" + kind.lower(), None)
