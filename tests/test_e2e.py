@@ -41,15 +41,19 @@ def _adaptive_controller_available() -> bool:
         return False
 
 
-def read_rows(path: Path) -> list[dict]:
-    """Complete rows of a CSV that another process is still writing (``#`` lines skipped)."""
+def read_rows(path: Path, truth: bool = False) -> list[dict]:
+    """Complete rows of a CSV that another process is still writing (``#`` lines skipped); ``truth``:
+    a SITL truth log, with the shared column names (``pos_n``, ``lambda_true_3``, ``motor_cmd_1``)."""
+    from pmrac_mav.runtime.fly import truth_row
+
     if not path.is_file():
         return []
     text = path.read_text()
     lines = [ln for ln in text.split("\n")[:-1] if ln and not ln.startswith("#")]  # last may be partial
     if len(lines) < 2:
         return []
-    return list(csv.DictReader(lines))
+    rows = list(csv.DictReader(lines))
+    return [truth_row(r) for r in rows] if truth else rows
 
 
 class Proc:
@@ -132,9 +136,9 @@ def test_sitl_and_companion_processes_fly_and_adapt_to_live_faults(tmp_path):
             assert r.returncode == 0, r.stderr
 
         def injected():
-            rows = read_rows(truth)
-            t_fault = next((float(r["t_s"]) for r in rows if float(r["lambda_3"]) < 0.81), None)
-            t_wind = next((float(r["t_s"]) for r in rows if float(r["wind_e_m_s"]) > 1.9), None)
+            rows = read_rows(truth, truth=True)
+            t_fault = next((float(r["t_s"]) for r in rows if float(r["lambda_true_3"]) < 0.81), None)
+            t_wind = next((float(r["t_s"]) for r in rows if float(r["wind_e"]) > 1.9), None)
             return (t_fault, t_wind) if t_fault is not None and t_wind is not None else None
 
         t_fault, t_wind = wait_for(injected, "fault and wind applied by the SITL", procs)
@@ -146,16 +150,16 @@ def test_sitl_and_companion_processes_fly_and_adapt_to_live_faults(tmp_path):
         assert comp.wait(WAIT_S) == 0, comp.text()[-3000:]
         text = comp.text()
         assert "stopping: signal SIGTERM" in text
-        wait_for(lambda: any(r["mode"] == "AUTO_LAND" for r in read_rows(truth)[-50:]),
+        wait_for(lambda: any(r["mode"] == "AUTO_LAND" for r in read_rows(truth, truth=True)[-50:]),
                  "the SITL landing after the companion left", (sitl,))
     finally:
         for p in (comp, sitl):
             if p is not None:
                 p.stop()
 
-    rows = read_rows(truth)
+    rows = read_rows(truth, truth=True)
     t = np.array([float(r["t_s"]) for r in rows])
-    pos = np.array([[float(r[k]) for k in ("pos_n_m", "pos_e_m", "pos_d_m")] for r in rows])
+    pos = np.array([[float(r[k]) for k in ("pos_n", "pos_e", "pos_d")] for r in rows])
     flying = (t > t_fault - 2.0) & np.array([r["mode"] == "OFFBOARD" for r in rows])
     err = np.linalg.norm(pos[flying] - HOVER_NED, axis=1)
     assert flying.sum() > 100 and err.max() < 1.0, f"left the hover box: {err.max():.2f} m"
@@ -314,11 +318,11 @@ def test_sigkilled_companion_the_sitl_holds_then_lands(tmp_path):
 
         def hovering():
             _drain_heartbeats(gcs, heartbeats)
-            rows = read_rows(truth)
+            rows = read_rows(truth, truth=True)
             fly = [r for r in rows if r["mode"] == "OFFBOARD" and r["armed"] == "1"]
             if len(fly) < 2 or float(fly[-1]["scenario_t_s"]) < 4.0:
                 return False
-            pos = np.array([float(fly[-1][k]) for k in ("pos_n_m", "pos_e_m", "pos_d_m")])
+            pos = np.array([float(fly[-1][k]) for k in ("pos_n", "pos_e", "pos_d")])
             return np.linalg.norm(pos - HOVER_NED) < 0.3
 
         wait_for(hovering, "take-off and hover", (sitl, comp))
@@ -327,24 +331,24 @@ def test_sigkilled_companion_the_sitl_holds_then_lands(tmp_path):
 
         def landed_and_disarmed():
             _drain_heartbeats(gcs, heartbeats)
-            rows = read_rows(truth)
+            rows = read_rows(truth, truth=True)
             modes = [r["mode"] for r in rows]
             return "AUTO_LAND" in modes and rows[-1]["armed"] == "0" and rows
         rows = wait_for(landed_and_disarmed, "the SITL holding, landing and disarming", (sitl,))
         t_end = float(rows[-1]["t_s"])
         wait_for(lambda: (_drain_heartbeats(gcs, heartbeats) or heartbeats) and not heartbeats[-1][1]
-                 and float(read_rows(truth)[-1]["t_s"]) > t_end + 1.5, "a disarmed heartbeat", (sitl,))
+                 and float(read_rows(truth, truth=True)[-1]["t_s"]) > t_end + 1.5, "a disarmed heartbeat", (sitl,))
     finally:
         for p in (comp, sitl):
             if p is not None:
                 p.stop()
         gcs.close()
 
-    rows = read_rows(truth)
+    rows = read_rows(truth, truth=True)
     t = np.array([float(r["t_s"]) for r in rows])
     modes = [r["mode"] for r in rows]
-    cmd = np.array([[float(r[f"cmd_{i}"]) for i in range(1, 5)] for r in rows])
-    pos = np.array([[float(r[k]) for k in ("pos_n_m", "pos_e_m", "pos_d_m")] for r in rows])
+    cmd = np.array([[float(r[f"motor_cmd_{i}"]) for i in range(1, 5)] for r in rows])
+    pos = np.array([[float(r[k]) for k in ("pos_n", "pos_e", "pos_d")] for r in rows])
     armed = np.array([r["armed"] == "1" for r in rows])
     assert _runs(modes)[-3:] == ["OFFBOARD", "AUTO_LOITER", "AUTO_LAND"]
     i_hold = modes.index("AUTO_LOITER", max(i for i, m in enumerate(modes) if m == "OFFBOARD"))
@@ -530,3 +534,26 @@ def test_fast_codec_frames_and_decodes_like_pymavlink():
     raw[12] ^= 1
     assert codec.decode(bytes(raw)) is None
     assert codec.decode(msgs[0].pack(ref_mav) + msgs[1].pack(ref_mav)) is None
+
+
+@pytest.mark.slow
+def test_fly_signed_and_rates_output(tmp_path):
+    """Both processes with one signing key (every frame signed and checked), then body rates + thrust."""
+    import os
+
+    from pmrac_mav.runtime.fly import fly
+
+    key = tmp_path / "key"
+    key.write_text("a passphrase both ends derive the same key from\n")
+    os.chmod(key, 0o600)
+    res = fly(ROOT / "configs/scenarios/takeoff_hover.toml", duration_s=3.0, log_dir=tmp_path / "signed",
+              signing_key_file=key)
+    sig = res.companion_stats["signing"]
+    assert sig["accepted"] > 1000 and sig["unsigned_dropped"] == 0 and sig["bad_signature"] == 0
+    assert res.summary["pos_err_peak_m"] < 0.5 and not res.summary["crashed"]
+    res = fly(ROOT / "configs/scenarios/takeoff_hover.toml", duration_s=3.0, log_dir=tmp_path / "rates",
+              output="rates-mavlink")
+    s = res.summary
+    assert s["output"] == "rates-mavlink" and s["layers"] == ["position (P-MRAC: disturbance estimate)", "attitude"]
+    assert s["pos_err_peak_m"] < 0.5 and not s["crashed"] and not s["left_offboard"]
+    assert res.companion_stats["counters"]["setpoints"] > 1000

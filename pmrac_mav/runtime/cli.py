@@ -29,7 +29,9 @@ EXIT_SAFETY_HOLD = 3
 
 DEFAULT_VEHICLE_NAME = "px4_sih_quadx.toml"
 DEFAULT_COMPANION_URL = "udpin:0.0.0.0:14540"
-DEFAULT_GCS_URL = "udpin:0.0.0.0:14550"
+DEFAULT_GCS_URL = "udpout:127.0.0.1:18570"
+"""Where ``inject`` / ``profile play`` connect: the SITL's local tool port (PX4 SITL's 18570), so they never
+take 14550 from a ground station."""
 OUTPUT_CHOICES = ("actuators-mavlink", "rates-mavlink", "actuators-dds")
 
 
@@ -142,11 +144,11 @@ def cmd_sitl(args) -> int:
     from ..config.sensors import SensorsConfig
     from ..config.vehicle import load_vehicle
     from ..link.transport import parse_url
-    from sitl.mavlink_vehicle import DEFAULT_RATES_HZ, DEFAULT_URLS, SitlOptions, build_sitl
+    from sitl.mavlink_vehicle import DEFAULT_RATES_HZ, SitlOptions, build_sitl, instance_system_id, instance_urls
 
     from dataclasses import replace
 
-    urls = args.connect or list(DEFAULT_URLS)
+    urls = args.connect or list(instance_urls(args.instance))  # bad instance: one-line ValueError
     for u in urls:
         parse_url(u)  # bad URL: one-line ValueError
     check_number("--speed", args.speed, 0.0, 1000.0, lo_open=True)
@@ -162,6 +164,7 @@ def cmd_sitl(args) -> int:
         raise ValueError(f"--rate: unknown stream {sorted(unknown)[0]} (known: {', '.join(DEFAULT_RATES_HZ)})")
     params = _key_values(args.param, "--param")
     opts = SitlOptions(rates_hz=rates, params=params, timeline_start=args.timeline_start,
+                       system_id=instance_system_id(args.instance),
                        timeline_delay_s=args.timeline_delay, log_path=args.log,
                        actuator_group=args.actuator_group)
     say = _say("sitl", args.quiet)
@@ -239,8 +242,11 @@ def _add_sitl(sub) -> None:
         epilog=f"Parameters (PARAM_SET, live): {params}. Streams (--rate NAME=HZ): "
                + ", ".join(f"{k} {v:g}" for k, v in DEFAULT_RATES_HZ.items()) + " Hz.")
     p.add_argument("--connect", action="append", metavar="URL",
-                   help=f"link (repeatable); default: {' and '.join(DEFAULT_URLS)} "
-                        "(the offboard/API port and the ground-station port, as PX4 SITL)")
+                   help=f"link (repeatable); default: {', '.join(DEFAULT_URLS)} "
+                        "(the offboard/API port, the ground-station port and the local tool port, as PX4 SITL)")
+    p.add_argument("-i", "--instance", type=int, default=0, metavar="N",
+                   help="instance N like PX4 SITL: API port 14540+N, GCS 14550, local tool port 18570+N, "
+                        "system id 1+N")
     p.add_argument("--lockstep", action="store_true",
                    help="advance physics only as the controller answers each attitude sample (deterministic, "
                         "faster than real time); default: real time")
@@ -284,6 +290,7 @@ def build_companion(args):
     from ..jit import is_cached
     from ..link.autopilot import MavlinkAutopilot
     from ..link.transport import PymavlinkTransport, parse_url
+    from .. import __version__
     from .companion import CompanionCore, CompanionLog, flight_kernels, runtime_config_from_toml, warm_up
 
     for flag, path in (("--log", args.log), ("--ulog", args.ulog), ("--tlog", args.tlog), ("--stats", args.stats)):
@@ -344,7 +351,8 @@ def build_companion(args):
     log = None
     if args.log or args.ulog:
         log = CompanionLog(args.log, ulog=args.ulog, meta={
-            "source": "pmrac-mav run", "controller": args.controller, "vehicle": vehicle.name,
+            "source": "pmrac-mav run", "pmrac_mav_version": __version__, "controller": args.controller,
+            "vehicle": vehicle.name,
             "scenario": scenario.name if scenario else "companion", "connect": args.connect,
             "output": cfg.output, "inner_hz": cfg.inner_hz, "outer_hz": cfg.outer_hz,
             "note": "pos/vel/attitude are the autopilot's estimates; truth columns are NaN"})
@@ -369,7 +377,7 @@ def build_companion(args):
                                 actuator_range=cfg.actuator_range)
     from .companion import layers_for
 
-    say(f"output {cfg.output}: on the companion: {', '.join(layers_for(cfg.output))}"
+    say(f"pmrac-mav {__version__}, output {cfg.output}: on the companion: {', '.join(layers_for(cfg.output))}"
         + ("; PX4's rate loop and allocator close the inner loop, adaptive allocation off"
            if cfg.output == "rates-mavlink" else ""))
     return link, core

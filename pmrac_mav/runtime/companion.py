@@ -744,6 +744,12 @@ class CompanionCore:
         values += [(f"thd_att_{a}", est.theta_d_att_n_m[i]) for i, a in enumerate("xyz")]
         values += [(f"e_pos_{a}", est.e_pos_m_s[i]) for i, a in enumerate("ned")]
         values += [(f"e_att_{a}", est.e_att_rad_s[i]) for i, a in enumerate("xyz")]
+        coll = getattr(est, "collective_hat", None)   # collective + pattern form, where the controller has it
+        if coll is not None:
+            values.append(("lam_coll", coll))
+        pattern = getattr(est, "pattern_hat", None)
+        if pattern is not None:
+            values += [(f"lam_pat_{i + 1}", pattern[i]) for i in range(len(pattern))]
         self.outbox.append(EstimateValues(t_us, tuple((n, float(v)) for n, v in values)))
         self.counters["estimates"] += 1
 

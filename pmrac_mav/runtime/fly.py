@@ -272,10 +272,24 @@ class _Progress:
 
 
 # --------------------------------------------------------------------------- logs
+TRUTH_ALIASES = {"pos_n_m": "pos_n", "pos_e_m": "pos_e", "pos_d_m": "pos_d", "vel_n_m_s": "vel_n",
+                 "vel_e_m_s": "vel_e", "vel_d_m_s": "vel_d", "wind_n_m_s": "wind_n", "wind_e_m_s": "wind_e",
+                 "wind_d_m_s": "wind_d",
+                 **{f"lambda_{i}": f"lambda_true_{i}" for i in range(1, 5)},
+                 **{f"cmd_{i}": f"motor_cmd_{i}" for i in range(1, 5)},
+                 **{f"thrust_{i}_n": f"thrust_act_{i}" for i in range(1, 5)}}
+"""Older SITL truth-log column names -> the shared flight-log vocabulary (:mod:`pmrac_mav.sim.log`)."""
+
+
+def truth_row(row: dict) -> dict:
+    """A truth-log CSV row with the shared column names (older names are renamed)."""
+    return {TRUTH_ALIASES.get(k, k): v for k, v in row.items()}
+
+
 def read_truth(path: str | Path) -> dict[str, np.ndarray]:
-    """The SITL truth log as columns (numbers as float; ``mode`` as strings)."""
+    """The SITL truth log as columns with the shared names (numbers as float; ``mode`` as strings)."""
     with Path(path).open(newline="") as fh:
-        rows = list(csv.DictReader(fh))
+        rows = [truth_row(r) for r in csv.DictReader(fh)]
     if not rows:
         return {}
     out = {}
@@ -302,7 +316,7 @@ def truth_on_scenario_time(truth: dict, t_end_s: float) -> tuple[np.ndarray, np.
     if s is None:
         return np.zeros(0), np.zeros((0, 3))
     m = np.isfinite(s) & (s >= -1e-6) & (s <= t_end_s + 1e-6)
-    pos = np.column_stack([truth[k][m] for k in ("pos_n_m", "pos_e_m", "pos_d_m")])
+    pos = np.column_stack([truth[k][m] for k in ("pos_n", "pos_e", "pos_d")])
     return s[m], pos
 
 
@@ -329,7 +343,7 @@ def summarise(sc, truth_path: Path, scen_s: float, cst: dict, sst: dict, *, cont
                                       else None),
                    settle_s=settle_time(t, norm, last if last is not None else 0.0, SETTLE_BAND_M))
         m = np.isfinite(truth["scenario_t_s"]) & (truth["scenario_t_s"] <= scen_s + 1e-6)
-        out["lambda_true_final"] = [float(truth[f"lambda_{i}"][m][-1]) for i in range(1, 5)]
+        out["lambda_true_final"] = [float(truth[f"lambda_true_{i}"][m][-1]) for i in range(1, 5)]
         modes = truth["mode"][m]
         out["crashed"] = bool(sst.get("crashed", False))
         out["left_offboard"] = bool(np.any(modes[np.isfinite(truth["scenario_t_s"][m])] != "OFFBOARD"))

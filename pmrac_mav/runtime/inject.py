@@ -47,7 +47,8 @@ FAILURE_TYPE_OK = 0
 FAILURE_TYPE_OFF = 1
 GCS_SYSTEM_ID = 255
 GCS_COMPONENT_ID = 190          # MAV_COMP_ID_MISSIONPLANNER, as ground-station tools use
-DEFAULT_CONNECT_URL = "udpin:0.0.0.0:14550"
+DEFAULT_CONNECT_URL = "udpout:127.0.0.1:18570"
+"""The SITL's local tool port (PX4 SITL instance 0's 18570): a ground station keeps 14550."""
 DEFAULT_TIMEOUT_S = 10.0
 DEFAULT_RETRIES = 5
 PROFILE_TICK_S = 0.1
