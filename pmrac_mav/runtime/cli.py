@@ -667,6 +667,10 @@ def cmd_fly(args) -> int:
             raise ValueError(f"--log-dir {args.log_dir}: not a directory")
         check_writable("--log-dir", d / "truth.csv")
     signing_key_of(args)  # a bad key file: one line, exit 2, before anything starts
+    if args.autopilot == "px4":
+        return _fly_px4(args)
+    if args.autopilot != "sitl":
+        raise ValueError(f"--autopilot must be sitl or px4, got {args.autopilot!r}")
     try:
         res = fly(args.scenario, controller=args.controller, lockstep=not args.realtime, log_dir=args.log_dir,
                   duration_s=args.duration, seed=args.seed, perfect_sensors=args.perfect_sensors,
@@ -675,6 +679,30 @@ def cmd_fly(args) -> int:
     except (FlyError, OSError) as exc:
         return _fail("fly", exc)
     print(json.dumps(res.summary) if args.json else format_summary(res.summary), flush=True)
+    return EXIT_OK
+
+
+def _fly_px4(args) -> int:
+    """``fly --autopilot px4``: real PX4 SITL (PX4_SITL_DIR) with its own controllers on this project's
+    plant (:func:`sitl.px4_hil.flight.fly_px4`); no companion."""
+    from ..config.scenario import load_scenario
+    from ..resources import find_scenario
+
+    if args.output or args.signing_key:
+        raise ValueError("--autopilot px4 flies PX4's own controllers: --output and --signing-key do not apply")
+    from sitl.px4_hil.flight import fly_px4
+    from sitl.px4_hil.simulator import HilError
+
+    sc = load_scenario(find_scenario(args.scenario))
+    try:
+        res = fly_px4(sc, seed=args.seed, hover_s=args.duration, say=_say("fly", args.quiet or args.json))
+    except (HilError, OSError) as exc:
+        return _fail("fly", exc)
+    if args.json:
+        print(json.dumps(res), flush=True)
+    else:
+        w = max(len(str(k)) for k in res) if res else 0
+        print("\n".join(f"{k:<{w}}  {v}" for k, v in res.items()), flush=True)
     return EXIT_OK
 
 
@@ -701,6 +729,9 @@ def _add_fly(sub) -> None:
     p.add_argument("--gcs", metavar="URL", help="also stream to a ground station, e.g. udpout:127.0.0.1:14550")
     p.add_argument("--output", metavar="MODE", help="actuators-mavlink (default), rates-mavlink or actuators-dds "
                    "(see 'pmrac-mav run --help')")
+    p.add_argument("--autopilot", default="sitl", metavar="NAME",
+                   help="sitl (default: the bundled PX4-like SITL and the companion) or px4 (real PX4 SITL from "
+                        "PX4_SITL_DIR with PX4's own controllers on this project's plant, no companion)")
     _add_signing(p)
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
