@@ -10,7 +10,7 @@ entry points and reads its state for telemetry:
   collective thrust, closed by PX4's rate loop and allocation in
   :mod:`sitl.rate_control`), :meth:`VehicleCore.note_setpoint`, and the commander's entry points
   (:class:`sitl.commander.Commander`: ``arm_disarm``, ``set_mode_command``,
-  ``land``, ``takeoff``, ``terminate``) plus :meth:`inject_motor_failure`;
+  ``land``, ``takeoff``, ``terminate``) plus :meth:`inject_failure_command`;
 - outputs: :meth:`sample` (the sensor outputs at this instant),
   :meth:`truth`, ``motor_cmd``, :meth:`landed_state_now`, :meth:`health`, and
   ``status_sinks`` (callables ``(severity, text)`` for operator messages);
@@ -47,6 +47,11 @@ from .truth_log import TruthLog
 from .wind import wind_from_speed_dir
 
 M = mavlink
+
+FAILURE_UNIT_SYSTEM_MOTOR = 101
+FAILURE_TYPE_OK = 0
+FAILURE_TYPE_OFF = 1
+"""MAV_CMD_INJECT_FAILURE: FAILURE_UNIT_SYSTEM_MOTOR, FAILURE_TYPE_OK, FAILURE_TYPE_OFF."""
 
 MAX_CHUNK_S = 0.01
 """Longest physics chunk between two checks (failsafes, timeline ramps)."""
@@ -284,6 +289,25 @@ class VehicleCore:
         self.plant.cmd[:] = thrust
 
     # ------------------------------------------------------------------ faults and environment
+    def inject_failure_command(self, unit_value, type_value, instance_value) -> int:
+        """MAV_CMD_INJECT_FAILURE (param 1 unit, 2 type, 3 instance) -> MAV_RESULT: motors only
+        (FAILURE_UNIT_SYSTEM_MOTOR), types OK and OFF, instance 0 (all) or 1..4; needs
+        SYS_FAILURE_EN = 1 (as PX4)."""
+        from .commander import as_int
+
+        if not self.params["SYS_FAILURE_EN"]:
+            self.status(M.MAV_SEVERITY_WARNING, "failure injection disabled (SYS_FAILURE_EN = 0)")
+            return M.MAV_RESULT_DENIED
+        unit, ftype, instance = as_int(unit_value, 0, 255), as_int(type_value, 0, 255), as_int(instance_value, 0, 255)
+        if unit is None or ftype is None or instance is None:
+            return M.MAV_RESULT_DENIED
+        if unit != FAILURE_UNIT_SYSTEM_MOTOR or ftype not in (FAILURE_TYPE_OK, FAILURE_TYPE_OFF):
+            return M.MAV_RESULT_UNSUPPORTED
+        if instance > 4:
+            return M.MAV_RESULT_DENIED
+        self.inject_motor_failure(instance, ftype == FAILURE_TYPE_OFF)
+        return M.MAV_RESULT_ACCEPTED
+
     def inject_motor_failure(self, instance: int, off: bool) -> None:
         """Motor ``instance`` (1..4, 0 = all) off or restored (MAV_CMD_INJECT_FAILURE)."""
         for i in (range(4) if instance == 0 else [instance - 1]):

@@ -142,9 +142,6 @@ ATT_IGNORE = M.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE
 RATES_IGNORE = (M.ATTITUDE_TARGET_TYPEMASK_BODY_ROLL_RATE_IGNORE | M.ATTITUDE_TARGET_TYPEMASK_BODY_PITCH_RATE_IGNORE
                 | M.ATTITUDE_TARGET_TYPEMASK_BODY_YAW_RATE_IGNORE)
 
-FAILURE_UNIT_SYSTEM_MOTOR = 101
-FAILURE_TYPE_OK = 0
-FAILURE_TYPE_OFF = 1
 
 FTP_HEADER = struct.Struct("<HBBBBBBI")
 """MAVLink FTP payload header: seq, session, opcode, size, req_opcode, burst_complete, padding, offset."""
@@ -407,6 +404,10 @@ class MavlinkVehicle:
             self.answered = False
             self.clock.on_sample_sent(wall)
         return sample
+
+    def position_due(self, step: int) -> bool:
+        """True if the outer loop's sample goes out at ``step`` (see :meth:`sitl.streams.Streams.position_due`)."""
+        return self.streams.position_due(step)
 
     def _on_answer(self, time_usec: int, wall: float, resolution_us: int = 1) -> None:
         """A setpoint stamped ``time_usec`` arrived: it answers the awaited sample (lockstep). A stamp of
@@ -711,18 +712,7 @@ class MavlinkVehicle:
         self.core.status(M.MAV_SEVERITY_NOTICE, "rebooted")
 
     def _cmd_inject_failure(self, p):
-        if not self.params["SYS_FAILURE_EN"]:
-            self.core.status(M.MAV_SEVERITY_WARNING, "failure injection disabled (SYS_FAILURE_EN = 0)")
-            return M.MAV_RESULT_DENIED, []
-        unit, ftype, instance = as_int(p[0], 0, 255), as_int(p[1], 0, 255), as_int(p[2], 0, 255)
-        if unit is None or ftype is None or instance is None:
-            return M.MAV_RESULT_DENIED, []
-        if unit != FAILURE_UNIT_SYSTEM_MOTOR or ftype not in (FAILURE_TYPE_OK, FAILURE_TYPE_OFF):
-            return M.MAV_RESULT_UNSUPPORTED, []
-        if instance > 4:
-            return M.MAV_RESULT_DENIED, []
-        self.core.inject_motor_failure(instance, ftype == FAILURE_TYPE_OFF)
-        return M.MAV_RESULT_ACCEPTED, []
+        return self.core.inject_failure_command(p[0], p[1], p[2]), []
 
 
 def _reserved(p, *indices) -> bool:
