@@ -7,13 +7,21 @@ from pathlib import Path
 
 import numpy as np
 
-TRUTH_LOG_COLUMNS = (["t_s", "armed", "mode", "pos_n_m", "pos_e_m", "pos_d_m", "vel_n_m_s", "vel_e_m_s",
-                      "vel_d_m_s", "qw", "qx", "qy", "qz", "p_rad_s", "q_rad_s", "r_rad_s"]
-                     + [f"lambda_{i}" for i in range(1, 5)] + [f"cmd_{i}" for i in range(1, 5)]
-                     + [f"thrust_{i}_n" for i in range(1, 5)] + ["wind_n_m_s", "wind_e_m_s", "wind_d_m_s"]
-                     + ["scenario_t_s"])
-"""Columns of the SITL's truth log (``--log``); ``scenario_t_s`` is the scenario timeline's time
-(NaN before it starts), i.e. the in-process simulator's ``t_s``."""
+from .streams import euler
+
+NED = ("n", "e", "d")
+ROTORS = ("1", "2", "3", "4")
+TRUTH_LOG_COLUMNS = (["t_s", "armed", "mode"] + [f"pos_{a}" for a in NED] + [f"vel_{a}" for a in NED]
+                     + ["roll", "pitch", "yaw", "qw", "qx", "qy", "qz", "omega_x", "omega_y", "omega_z"]
+                     + [f"lambda_true_{i}" for i in ROTORS] + [f"motor_cmd_{i}" for i in ROTORS]
+                     + [f"thrust_cmd_{i}" for i in ROTORS] + [f"thrust_act_{i}" for i in ROTORS]
+                     + [f"wind_{a}" for a in NED] + ["scenario_t_s"])
+"""Columns of the SITL's truth log (``--log``), in the vocabulary of ``pmrac-mav sim --log``
+(:data:`pmrac_mav.sim.log.LOG_COLUMNS`: position, velocity NED in m and m/s, ZYX Euler angles and
+body rates FRD in rad and rad/s, rotor thrust commanded and produced in N, true efficiency, wind
+NED in m/s), plus what only the SITL knows: ``armed``, the PX4 ``mode``, the quaternion
+``qw..qz``, the normalised motor command ``motor_cmd_i`` (0..1) and ``scenario_t_s``, the
+scenario timeline's time (NaN before it starts), i.e. the in-process simulator's ``t_s``."""
 
 FLUSH_PERIOD_S = 0.5
 """Wall-clock period of the log's flush (a killed SITL loses at most this much)."""
@@ -34,9 +42,12 @@ class TruthLog:
         x = core.plant.truth()
         c = core.commander
         row = [f"{t:.4f}", int(c.armed), c.mode_name]
-        row += [f"{v:.5f}" for v in np.concatenate([x.pos_ned_m, x.vel_ned_m_s, x.q_wxyz, x.omega_frd_rad_s])]
+        row += [f"{v:.5f}" for v in np.concatenate([x.pos_ned_m, x.vel_ned_m_s])]
+        row += [f"{v:.5f}" for v in euler(x.q_wxyz)]
+        row += [f"{v:.5f}" for v in np.concatenate([x.q_wxyz, x.omega_frd_rad_s])]
         row += [f"{v:.4f}" for v in core.plant.efficiency]
         row += [f"{v:.4f}" for v in core.motor_cmd]
+        row += [f"{v:.4f}" for v in core.thrust_cmd]
         row += [f"{v:.4f}" for v in core.plant.applied_thrust_n]
         row += [f"{v:.3f}" for v in core.plant.wind.wind_ned]
         row.append(f"{t - core.timeline_origin_s():.4f}" if core.timeline_start is not None else "nan")

@@ -76,3 +76,20 @@ def test_instance_ports_follow_px4_sitl():
     for bad in (-1, 255, 1.5, float("nan"), "2", True):
         with pytest.raises(ValueError, match="instance must be"):
             instance_urls(bad)
+
+
+def test_truth_log_speaks_the_sim_log_vocabulary(vehicle_cfg, tmp_path):
+    from pmrac_mav.sim.log import COLUMN_NAMES, FlightLog
+    from sitl.truth_log import TRUTH_LOG_COLUMNS
+
+    shared = {c for c in COLUMN_NAMES if c.split("_")[0] in ("pos", "vel", "roll", "pitch", "yaw", "wind")
+              or c.startswith(("thrust_cmd", "thrust_act", "lambda_true"))} | {"t_s"}
+    assert shared <= set(TRUTH_LOG_COLUMNS), shared - set(TRUTH_LOG_COLUMNS)
+    path = tmp_path / "truth.csv"
+    sitl = make_sitl(vehicle_cfg, log_path=str(path))
+    sitl.core.open_log(path)
+    gcs = Gcs(sitl)
+    gcs.run(0.5)
+    sitl.close()
+    log = FlightLog.load(path)
+    assert len(log) >= 20 and abs(log.col("pos_d")[-1]) < 0.05 and log.col("lambda_true_3")[-1] == 1.0
