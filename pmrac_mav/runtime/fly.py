@@ -349,7 +349,8 @@ def summarise(sc, truth_path: Path, scen_s: float, cst: dict, sst: dict, *, cont
         out["left_offboard"] = bool(np.any(modes[np.isfinite(truth["scenario_t_s"][m])] != "OFFBOARD"))
     est = cst.get("estimates_final") or {}
     adaptive = controller != "baseline"
-    out["lambda_hat_final"] = est.get("lambda_hat") if adaptive else None
+    # rates-mavlink: PX4 allocates, the effectiveness is not estimated (λ̂ stays at its initial 1)
+    out["lambda_hat_final"] = est.get("lambda_hat") if adaptive and cst.get("output") != "rates-mavlink" else None
     out["theta_d_pos_hat_final_n"] = est.get("theta_d_pos_n") if adaptive else None
     out["realtime_factor"] = cst.get("flight_realtime_factor") or cst.get("realtime_factor")
     clat = cst.get("latency_ms") or {}
