@@ -377,6 +377,23 @@ class DdsVehicle:
 
     # ------------------------------------------------------------------ views
     @property
+    def vehicle(self):
+        return self.plant.vehicle
+
+    @property
+    def params(self):
+        return self.core.params
+
+    @property
+    def t_s(self) -> float:
+        return self.plant.t_s
+
+    @property
+    def timeline_start_s(self) -> float | None:
+        """Plant time of scenario t = 0 (None until it is known)."""
+        return self.core.timeline_start
+
+    @property
     def armed(self) -> bool:
         return self.commander.armed
 
@@ -399,10 +416,13 @@ def build_dds_sitl(*, scenario=None, vehicle=None, seed: int | None = None, lock
     """A DDS vehicle ready to :meth:`~DdsVehicle.open`, from a scenario or a bare vehicle config
     (the same set-up as :func:`sitl.mavlink_vehicle.build_sitl`: the sample rate is the
     scenario's inner-loop rate, the position bucket its outer-loop rate)."""
+    from pmrac_mav.link.dds.participant import require
+
     from .clock import DEFAULT_LOCKSTEP_TIMEOUT_S
     from .mavlink_vehicle import warm_up_plant
     from .plant import Plant
 
+    require()  # the dds extra: DdsUnavailable (one line) before anything is built
     warm_up_plant(scenario.vehicle if scenario is not None else vehicle)
     opt = options or SitlOptions()
     events = ()

@@ -195,6 +195,7 @@ class DdsAutopilot(AutopilotLink):
         self._w = {}
         self._msgs = None
         self._seen = set()
+        self._diagnosis: str | None = None
         self._lock = threading.Lock()
         self.t_open_s = None
         self.notes = (f"DDS domain {self.domain_id}: inner loop on "
@@ -232,6 +233,11 @@ class DdsAutopilot(AutopilotLink):
     async def close(self) -> None:
         if self._closed and self.dp is None:
             return
+        if self.dp is not None and self._diagnosis is None:
+            try:
+                self._diagnosis = self._diagnose_now()  # kept for diagnose() after the close
+            except Exception:  # noqa: BLE001 - diagnosis is advisory
+                self._diagnosis = None
         self._closed = True
         dp, self.dp = self.dp, None
         if dp is not None:
@@ -410,9 +416,13 @@ class DdsAutopilot(AutopilotLink):
 
     # -- diagnosis -------------------------------------------------------------
     def diagnose(self) -> str | None:
-        """Why nothing arrives, in one line (None if telemetry is flowing)."""
+        """Why nothing arrives, in one line (None if telemetry is flowing); after :meth:`close`,
+        the diagnosis made at the close."""
         if self.dp is None:
-            return "DDS link is closed"
+            return self._diagnosis
+        return self._diagnose_now()
+
+    def _diagnose_now(self) -> str | None:
         if "status" in self._seen and "odometry" in self._seen:
             return None
         return diagnose_topics(self.dp.remote_topics(), self.dp.msgs, self.namespace, self.domain_id)
