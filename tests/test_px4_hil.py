@@ -159,13 +159,17 @@ class FakePx4:
             self.error = exc
 
     def _loop(self):
-        for _ in range(100):
+        deadline = time.monotonic() + 120.0  # the simulator may compile its kernels first (cold cache)
+        while True:
             try:
                 sock = socket.create_connection(("127.0.0.1", self.port), timeout=5.0)
                 break
             except ConnectionRefusedError:
+                if time.monotonic() > deadline:
+                    raise
                 time.sleep(0.05)
         sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        sock.settimeout(120.0)   # lockstep like PX4: wait for the plant (it may be compiling its kernels)
         mav = M.MAVLink(None, srcSystem=1, srcComponent=1)
         with sock:
             while True:
@@ -246,7 +250,7 @@ def test_lockstep_against_a_fake_px4_rises_holds_and_injects(tmp_path):
     # until the PARAM_SETs are on their way, so they land at a known instant (lockstep: the plant waits)
     gm = M.MAVLink(None, srcSystem=255, srcComponent=190)
     peer, values, t0 = None, {}, time.monotonic()
-    while time.monotonic() - t0 < 30 and len(values) < 2 and run.is_alive():
+    while time.monotonic() - t0 < 150 and len(values) < 2 and run.is_alive():  # cold cache: compiles first
         if peer is not None and fake.paused.is_set() and not fake.resume.is_set():
             # all four motors at 0.9 (SIM_ENGINE_FAIL mask, INT32 bytewise as PX4): thrust stays symmetric
             gcs.sendto(M.MAVLink_param_set_message(1, 1, b"SIM_ENGINE_MUL", 0.9, M.MAV_PARAM_TYPE_REAL32)
@@ -436,7 +440,7 @@ def test_sigterm_ends_cleanly_with_the_truth_log(tmp_path):
     try:
         fake = FakePx4(port).start()
         t0 = time.monotonic()
-        while time.monotonic() - t0 < 60 and len(fake.sensor_times) < 150:
+        while time.monotonic() - t0 < 150 and len(fake.sensor_times) < 150:
             time.sleep(0.05)
         assert len(fake.sensor_times) >= 150
         proc.send_signal(signal.SIGTERM)
