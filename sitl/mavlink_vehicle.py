@@ -56,7 +56,6 @@ from __future__ import annotations
 import collections
 import math
 import select
-import struct
 import threading
 import time
 
@@ -65,8 +64,11 @@ import numpy as np
 from pmrac_mav.link.transport import PX4_MODE_OFFBOARD, mavlink, px4_mode_name
 
 from .clock import LockstepClock, RealTimeClock
-from .commander import OFFBOARD_MAX_GAP_S, as_int, finite
+from .commander import OFFBOARD_MAX_GAP_S, as_int
 from .core import SitlOptions, VehicleCore
+from .mavlink_services import (  # noqa: F401  (CAPABILITIES, PACKAGE_VERSION: part of this module's interface)
+    CAPABILITIES, PACKAGE_VERSION, MavlinkCommands, ftp_reply,
+)
 from .links import Link, MemoryLink, SignControl  # noqa: F401  (MemoryLink: part of this module's interface)
 from .params import PARAM_SPECS, ParamProtocol  # noqa: F401  (PARAM_SPECS: part of this module's interface)
 from .streams import DEFAULT_RATES_HZ, ID_TO_STREAM, Streams  # noqa: F401
@@ -107,74 +109,17 @@ HEARTBEAT_PERIOD_S = 1.0
 RESEND_PERIOD_S = 0.5
 """Lockstep, before the first answer: how often (wall clock) the frozen t = 0 telemetry is re-sent."""
 
-FLIGHT_SW_VERSION = (1 << 24) | (13 << 16) | (3 << 8) | 255   # reported as PX4 v1.13.3 release
-CAPABILITIES = (M.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT | M.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
-                | M.MAV_PROTOCOL_CAPABILITY_MISSION_INT | M.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
-                | M.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
-                | M.MAV_PROTOCOL_CAPABILITY_FLIGHT_TERMINATION | M.MAV_PROTOCOL_CAPABILITY_MAVLINK2)
-
-
-def _package_version() -> str:
-    try:
-        from pmrac_mav import __version__
-        return str(__version__)
-    except ImportError:  # pragma: no cover - the package is always importable here
-        from importlib.metadata import version
-        return version("pmrac-mav")
-
-
-def _encode_version(text: str) -> int:
-    """``major.minor.patch`` as PX4 encodes a version: major << 24 | minor << 16 | patch << 8 | 255
-    (255: a release; 0 for anything that is not plain numbers)."""
-    parts = text.split("+")[0].split(".")[:3]
-    try:
-        major, minor, patch = (int(x) for x in (parts + ["0", "0"])[:3])
-    except ValueError:
-        return 0
-    return (major & 0xFF) << 24 | (minor & 0xFF) << 16 | (patch & 0xFF) << 8 | 255
-
-
-PACKAGE_VERSION = _package_version()
-PACKAGE_SW_VERSION = _encode_version(PACKAGE_VERSION)
-PACKAGE_VERSION_TEXT = PACKAGE_VERSION.encode("ascii", "replace")[:8].ljust(8, b"\0")
-
 ATT_IGNORE = M.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE
 RATES_IGNORE = (M.ATTITUDE_TARGET_TYPEMASK_BODY_ROLL_RATE_IGNORE | M.ATTITUDE_TARGET_TYPEMASK_BODY_PITCH_RATE_IGNORE
                 | M.ATTITUDE_TARGET_TYPEMASK_BODY_YAW_RATE_IGNORE)
 
 
-FTP_HEADER = struct.Struct("<HBBBBBBI")
-"""MAVLink FTP payload header: seq, session, opcode, size, req_opcode, burst_complete, padding, offset."""
-FTP_ACK, FTP_NAK = 128, 129
-FTP_TERMINATE_SESSION, FTP_RESET_SESSIONS = 1, 2
-FTP_PATH_OPCODES = frozenset({3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15})
-"""Opcodes that name a file or a session of one (list, open, read, create, write, remove, ...)."""
-FTP_ERR_UNKNOWN_COMMAND, FTP_ERR_FILE_NOT_FOUND = 7, 10
-
 SETPOINT_LIMIT = 1e3
 """A SET_ACTUATOR_CONTROL_TARGET control beyond this magnitude is rejected, not clipped."""
-
-MAX_INTERVAL_US = 3600e6
-"""SET_MESSAGE_INTERVAL: longest period accepted (an hour); longer is denied."""
 
 FORWARDED = frozenset({"NAMED_VALUE_FLOAT", "NAMED_VALUE_INT", "DEBUG_FLOAT_ARRAY", "DEBUG_VECT",
                        "DEBUG", "STATUSTEXT"})
 """Messages from other components that are forwarded to the other links (PX4 MAV_x_FORWARD)."""
-
-_COMMANDS = {  # MAV_CMD -> handler method (looked up on the instance)
-    M.MAV_CMD_REQUEST_MESSAGE: "_cmd_request_message",
-    M.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: "_cmd_capabilities",
-    M.MAV_CMD_SET_MESSAGE_INTERVAL: "_cmd_set_message_interval",
-    M.MAV_CMD_GET_MESSAGE_INTERVAL: "_cmd_get_message_interval",
-    M.MAV_CMD_COMPONENT_ARM_DISARM: "_cmd_arm_disarm",
-    M.MAV_CMD_DO_SET_MODE: "_cmd_do_set_mode",
-    M.MAV_CMD_NAV_LAND: "_cmd_land",
-    M.MAV_CMD_NAV_TAKEOFF: "_cmd_takeoff",
-    M.MAV_CMD_DO_FLIGHTTERMINATION: "_cmd_terminate",
-    M.MAV_CMD_INJECT_FAILURE: "_cmd_inject_failure",
-    M.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN: "_cmd_reboot",
-}
-
 
 class MavlinkVehicle:
     """A PX4 impersonation around a :class:`sitl.plant.Plant` (see module docstring).
@@ -199,6 +144,7 @@ class MavlinkVehicle:
         self.signing = SignControl(signing_key)   # MAVLink 2 signing of every link (off without a key)
         self.faces: list = []     # other faces on the same core (e.g. DDS): see add_face
         self.streams = Streams(plant.dt_s, self.opt.rates_hz)
+        self.commands = MavlinkCommands(self)
         self.param_protocol = ParamProtocol(self.params, for_me=self._for_me, send_all=self._send_all,
                                             on_change=self.core.on_param_change, stats=self.stats)
         self.core.status_sinks.append(self._statustext)
@@ -247,14 +193,6 @@ class MavlinkVehicle:
     @property
     def motor_cmd(self) -> np.ndarray:
         return self.core.motor_cmd
-
-    @property
-    def _thrust_cmd(self) -> np.ndarray:
-        return self.core.thrust_cmd
-
-    @property
-    def _timeline_zero(self) -> float | None:
-        return self.core.timeline_zero
 
     @property
     def _streams(self):
@@ -443,14 +381,6 @@ class MavlinkVehicle:
         return M.MAVLink_heartbeat_message(M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_PX4, base, c.custom_mode,
                                            status, 3)
 
-    def _autopilot_version(self):
-        """PX4's version as this SITL impersonates it (flight_sw_version), this package's version
-        as the middleware (``middleware_sw_version`` encoded like PX4's, the version text in
-        ``middleware_custom_version``)."""
-        return M.MAVLink_autopilot_version_message(
-            CAPABILITIES, FLIGHT_SW_VERSION, PACKAGE_SW_VERSION, 0, 0, [0] * 8, list(PACKAGE_VERSION_TEXT),
-            [0] * 8, 0, 0, 0x504D524143 + self.opt.system_id)
-
     # ------------------------------------------------------------------ messages in
     def _handle(self, msg, link, wall: float) -> None:
         kind = msg.get_type()
@@ -570,22 +500,11 @@ class MavlinkVehicle:
         self.core.status(M.MAV_SEVERITY_NOTICE, self.signing.setup(msg.secret_key, msg.initial_timestamp))
 
     def _on_file_transfer_protocol(self, msg, link, wall) -> None:
-        """MAVLink FTP: there is no file system; answer at once so clients fall back (MAVProxy's
-        parameter download, QGroundControl's component metadata) instead of waiting for a timeout."""
-        if not self._for_me(msg) or len(msg.payload) < FTP_HEADER.size:
-            return
-        seq, session, opcode, _size, _req, _burst, _pad, _offset = FTP_HEADER.unpack_from(bytes(msg.payload))
-        if opcode in (FTP_ACK, FTP_NAK):
-            return  # a reply, not a request
-        self.stats["ftp_requests"] += 1
-        if opcode in (FTP_TERMINATE_SESSION, FTP_RESET_SESSIONS):
-            reply, data = FTP_ACK, b""
-        else:
-            reply = FTP_NAK
-            data = bytes([FTP_ERR_FILE_NOT_FOUND if opcode in FTP_PATH_OPCODES else FTP_ERR_UNKNOWN_COMMAND])
-        payload = FTP_HEADER.pack((seq + 1) & 0xFFFF, session, reply, len(data), opcode, 0, 0, 0) + data
-        link.send(M.MAVLink_file_transfer_protocol_message(0, msg.get_srcSystem(), msg.get_srcComponent(),
-                                                           list(payload.ljust(251, b"\0"))))
+        if self._for_me(msg):
+            reply = ftp_reply(msg)
+            if reply is not None:
+                self.stats["ftp_requests"] += 1
+                link.send(reply)
 
     def _on_timesync(self, msg, link, wall) -> None:
         if msg.tc1 == 0:
@@ -593,111 +512,13 @@ class MavlinkVehicle:
 
     # ------------------------------------------------------------------ commands
     def _on_command_long(self, msg, link, wall) -> None:
-        self._command(msg, link, msg.command, (msg.param1, msg.param2, msg.param3, msg.param4,
-                                               msg.param5, msg.param6, msg.param7), wall)
+        self.commands.handle(msg, link, msg.command, (msg.param1, msg.param2, msg.param3, msg.param4,
+                                                      msg.param5, msg.param6, msg.param7), wall)
 
     def _on_command_int(self, msg, link, wall) -> None:
         # x, y: latitude and longitude in degE7 -> degrees, as COMMAND_LONG carries them
-        self._command(msg, link, msg.command, (msg.param1, msg.param2, msg.param3, msg.param4,
-                                               msg.x * 1e-7, msg.y * 1e-7, msg.z), wall)
-
-    def _command(self, msg, link, cmd: int, p, wall: float) -> None:
-        if not self._for_me(msg):
-            return
-        self.stats[f"cmd_{cmd}"] += 1
-        name = _COMMANDS.get(cmd)
-        if name is None:
-            result, after = M.MAV_RESULT_UNSUPPORTED, []
-        elif any(math.isinf(v) for v in p):
-            result, after = M.MAV_RESULT_DENIED, []  # no command gives an infinite parameter a meaning
-        else:
-            result, after = getattr(self, name)(p)
-        if result != M.MAV_RESULT_ACCEPTED:
-            self.stats["cmd_not_accepted"] += 1
-        link.send(M.MAVLink_command_ack_message(cmd, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent()))
-        for out in after:
-            if callable(out):
-                out(wall)   # an action that follows the ACK (reboot)
-            else:
-                link.send(out)
-
-    # each returns (MAV_RESULT, messages to send after the ACK); fields are finite or NaN here
-    def _cmd_request_message(self, p):
-        msg_id = as_int(p[0], 0, 0xFFFFFF)
-        if msg_id is None:
-            return M.MAV_RESULT_DENIED, []
-        if msg_id == M.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
-            return M.MAV_RESULT_ACCEPTED, [self._autopilot_version()]
-        name = ID_TO_STREAM.get(msg_id)
-        if name is None:
-            return M.MAV_RESULT_UNSUPPORTED, []
-        return M.MAV_RESULT_ACCEPTED, [self.streams.builder.message(name, self.core)]
-
-    def _cmd_capabilities(self, p):
-        return M.MAV_RESULT_ACCEPTED, [self._autopilot_version()]
-
-    def _cmd_set_message_interval(self, p):
-        msg_id = as_int(p[0], 0, 0xFFFFFF)
-        if msg_id is None or not finite(p[1]) or p[1] > MAX_INTERVAL_US:
-            return M.MAV_RESULT_DENIED, []
-        name = ID_TO_STREAM.get(msg_id)
-        if name is None:
-            return M.MAV_RESULT_UNSUPPORTED, []
-        if p[1] < 0 and self.clock.lockstep and name == "ATTITUDE_QUATERNION":
-            return M.MAV_RESULT_DENIED, []  # lockstep needs its sample stream
-        self.streams.set_interval(name, p[1], self.plant.step_count)
-        return M.MAV_RESULT_ACCEPTED, []
-
-    def _cmd_get_message_interval(self, p):
-        msg_id = as_int(p[0], 0, 0xFFFFFF)
-        if msg_id is None:
-            return M.MAV_RESULT_DENIED, []
-        name = ID_TO_STREAM.get(msg_id)
-        if name is None:
-            return M.MAV_RESULT_UNSUPPORTED, []
-        return M.MAV_RESULT_ACCEPTED, [M.MAVLink_message_interval_message(msg_id, self.streams.interval_us(name))]
-
-    def _cmd_arm_disarm(self, p):
-        if not _reserved(p, 2, 3, 4, 5, 6):
-            return M.MAV_RESULT_DENIED, []
-        return self.commander.arm_disarm(p[0], p[1]), []
-
-    def _cmd_do_set_mode(self, p):
-        if not _reserved(p, 3, 4, 5, 6):
-            return M.MAV_RESULT_DENIED, []
-        return self.commander.set_mode_command(p[0], p[1], p[2]), []
-
-    def _cmd_land(self, p):
-        if not (_reserved(p, 0, 1, 2) and _position_ok(p)):
-            return M.MAV_RESULT_DENIED, []
-        return self.commander.land(), []
-
-    def _cmd_takeoff(self, p):
-        if not (_reserved(p, 1, 2) and _optional_in(p[0], -90.0, 90.0) and _position_ok(p)):
-            return M.MAV_RESULT_DENIED, []
-        return self.commander.takeoff(), []
-
-    def _cmd_terminate(self, p):
-        value = as_int(p[0], 0, 1)
-        if value is None or not _reserved(p, 1, 2, 3, 4, 5, 6):
-            return M.MAV_RESULT_DENIED, []
-        return self.commander.terminate(value), []
-
-    def _cmd_reboot(self, p):
-        action = as_int(p[0], 0, 3)
-        if action is None or not _reserved(p, 1, 2, 3, 4, 5, 6):
-            return M.MAV_RESULT_DENIED, []
-        if action == 0:
-            return M.MAV_RESULT_ACCEPTED, []
-        if action != 1:
-            return M.MAV_RESULT_UNSUPPORTED, []   # shutdown, bootloader: nothing to do in a simulator
-        if self.commander.armed:
-            self.core.status(M.MAV_SEVERITY_WARNING, "reboot denied: armed")
-            return M.MAV_RESULT_DENIED, []
-        if self.clock.lockstep:
-            self.core.status(M.MAV_SEVERITY_WARNING, "reboot denied: not in lockstep (restart the SITL)")
-            return M.MAV_RESULT_DENIED, []
-        return M.MAV_RESULT_ACCEPTED, [self._reboot]
+        self.commands.handle(msg, link, msg.command, (msg.param1, msg.param2, msg.param3, msg.param4,
+                                                      msg.x * 1e-7, msg.y * 1e-7, msg.z), wall)
 
     def _reboot(self, wall: float) -> None:
         """Back to boot (:meth:`sitl.core.VehicleCore.reboot`), the streams and the clock from t = 0."""
@@ -710,26 +531,6 @@ class MavlinkVehicle:
         self.answered = False
         self._boundary_done = False
         self.core.status(M.MAV_SEVERITY_NOTICE, "rebooted")
-
-    def _cmd_inject_failure(self, p):
-        return self.core.inject_failure_command(p[0], p[1], p[2]), []
-
-
-def _reserved(p, *indices) -> bool:
-    """Reserved command parameters are 0 or NaN (anything else: a malformed command)."""
-    return all(p[i] == 0.0 or p[i] != p[i] for i in indices)
-
-
-def _optional_in(v, lo: float, hi: float) -> bool:
-    """NaN ("use the default") or a value in [lo, hi]."""
-    return v != v or lo <= v <= hi
-
-
-def _position_ok(p) -> bool:
-    """Yaw (param 4, deg), latitude, longitude (5, 6, deg) and altitude (7, m) of a NAV command:
-    NaN (current) or in range."""
-    return (_optional_in(p[3], -360.0, 360.0) and _optional_in(p[4], -90.0, 90.0)
-            and _optional_in(p[5], -180.0, 180.0) and _optional_in(p[6], -1000.0, 100000.0))
 
 
 # --------------------------------------------------------------------------- factory
@@ -783,20 +584,30 @@ def warm_up_plant(vehicle) -> None:
 class SitlThread:
     """Run a :class:`MavlinkVehicle` in a background thread (``with SitlThread(v): ...``).
 
-    Leaving the block stops the loop, joins the thread and closes the links.
+    Leaving the block stops the loop, joins the thread and closes the links. An exception that
+    ended the loop is kept in ``error`` and raised when the block is left (unless the block
+    itself raised), so a test cannot pass on a vehicle that died in its thread.
     """
 
     def __init__(self, vehicle: MavlinkVehicle, *, join_timeout_s: float = 30.0):
         self.vehicle = vehicle
         self.join_timeout_s = join_timeout_s
-        self.thread = threading.Thread(target=vehicle.run, name="sitl", daemon=True)
+        self.thread = threading.Thread(target=self._run, name="sitl", daemon=True)
         self.error: BaseException | None = None
+
+    def _run(self) -> None:
+        try:
+            self.vehicle.run()
+        except BaseException as exc:  # noqa: BLE001 - handed to the owner of the thread
+            self.error = exc
 
     def __enter__(self) -> MavlinkVehicle:
         self.thread.start()
         return self.vehicle
 
-    def __exit__(self, *exc) -> None:
+    def __exit__(self, exc_type, *exc) -> None:
         self.vehicle.stop()
         self.thread.join(self.join_timeout_s)
         self.vehicle.close()
+        if self.error is not None and exc_type is None:
+            raise RuntimeError(f"the SITL loop ended with {type(self.error).__name__}: {self.error}") from self.error

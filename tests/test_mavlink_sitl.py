@@ -341,7 +341,7 @@ def test_setpoints_drive_motors_only_when_armed_in_offboard(vehicle_cfg):
                    each=lambda new: gcs.setpoint([0.1, 0.2, float("nan"), 0.4]))
     np.testing.assert_allclose(out.actuator[:4], [0.1, 0.2, 0.0, 0.4], rtol=1e-6)
     # thrust from the vehicle's thrust curve (factor 0 for the SIH quad: linear)
-    np.testing.assert_allclose(sitl._thrust_cmd, np.array([0.1, 0.2, 0.0, 0.4]) * vehicle_cfg.thrust_max_n,
+    np.testing.assert_allclose(sitl.core.thrust_cmd, np.array([0.1, 0.2, 0.0, 0.4]) * vehicle_cfg.thrust_max_n,
                                rtol=1e-6)
     # a non-linear thrust curve (THR_MDL_FAC-style): T = T_max (f c^2 + (1 - f) c)
     curved = vehicle_cfg.with_changes(thrust_curve_factor=0.5)
@@ -350,7 +350,7 @@ def test_setpoints_drive_motors_only_when_armed_in_offboard(vehicle_cfg):
     sitl2._on_set_actuator_control_target(M.MAVLink_set_actuator_control_target_message(
         0, 0, 1, 1, [0.5, 1.0, 0.0, 0.2, 0, 0, 0, 0]), None, 0.0)
     c = np.array([0.5, 1.0, 0.0, 0.2])
-    np.testing.assert_allclose(sitl2._thrust_cmd, curved.thrust_max_n * (0.5 * c * c + 0.5 * c), rtol=1e-6)
+    np.testing.assert_allclose(sitl2.core.thrust_cmd, curved.thrust_max_n * (0.5 * c * c + 0.5 * c), rtol=1e-6)
     # a setpoint addressed to another system is ignored
     gcs.send(M.MAVLink_set_actuator_control_target_message(0, 0, 7, 1, [0.9] * 8))
     gcs.run(0.01)
@@ -430,7 +430,7 @@ def test_lockstep_handles_messages_after_the_answer_at_the_next_sample(vehicle_c
     gcs.step(0.001)
     text = next(m for m in gcs.log if m.get_type() == "STATUSTEXT" and m.text == "armed")
     assert text is not None and sitl.armed
-    assert sitl._timeline_zero == pytest.approx(0.004)
+    assert sitl.core.timeline_zero == pytest.approx(0.004)
 
 
 def test_scenario_timeline_on_the_sitl_clock(vehicle_cfg):
@@ -452,7 +452,7 @@ def test_scenario_timeline_on_the_sitl_clock(vehicle_cfg):
     gcs.run(1.0)
     assert sitl.plant.efficiency.tolist() == [1, 1, 1, 1]  # timeline starts at the first arming
     gcs.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1)
-    t_arm = sitl._timeline_zero
+    t_arm = sitl.core.timeline_zero
     gcs.run(t_arm + 0.6 - sitl.t_s)
     np.testing.assert_allclose(sitl.plant.efficiency, [1, 1, 0.8, 1])
     assert sitl.params["SIM_MOT3_EFF"] == pytest.approx(0.8)

@@ -93,3 +93,19 @@ def test_truth_log_speaks_the_sim_log_vocabulary(vehicle_cfg, tmp_path):
     sitl.close()
     log = FlightLog.load(path)
     assert len(log) >= 20 and abs(log.col("pos_d")[-1]) < 0.05 and log.col("lambda_true_3")[-1] == 1.0
+
+
+def test_sitl_thread_reports_a_loop_that_died(vehicle_cfg):
+    from sitl.mavlink_vehicle import SitlThread
+
+    v = make_sitl(vehicle_cfg)
+
+    def broken(wall_s=None):
+        raise OverflowError("test")
+
+    v.poll = broken
+    with pytest.raises(RuntimeError, match="OverflowError: test"):
+        with SitlThread(v) as running:
+            import time
+            time.sleep(0.2)
+            assert running is v
