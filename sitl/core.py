@@ -129,6 +129,7 @@ class VehicleCore:
         self.vehicle = plant.vehicle
         self.opt = options or SitlOptions()
         self.params = Params(PARAM_SPECS, self.opt.params)
+        self.params.values["MAV_SYS_ID"] = int(self.opt.system_id)   # what the links send (read only)
         self.log = log or (lambda text: None)
         self.stats = stats if stats is not None else collections.Counter()
         self.status_sinks: list = []          # callables (severity, text)

@@ -109,3 +109,34 @@ def test_sitl_thread_reports_a_loop_that_died(vehicle_cfg):
             import time
             time.sleep(0.2)
             assert running is v
+
+
+def test_a_listening_link_answers_only_its_latest_peers():
+    import socket
+    import time
+
+    from pmrac_mav.link.transport import free_udp_port
+    from sitl.links import MAX_PEERS, Link
+
+    port = free_udp_port()
+    link = Link(f"udpin:127.0.0.1:{port}", 1, 1)
+    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(MAX_PEERS + 3)]
+    try:
+        hb = M.MAVLink_heartbeat_message(6, 8, 0, 0, 0, 3).pack(M.MAVLink(None, 250, 1))
+        for s in socks:
+            s.sendto(hb, ("127.0.0.1", port))
+            time.sleep(0.01)
+            link.read()
+        assert len(link.conn.clients) == MAX_PEERS
+        assert {s.getsockname()[1] for s in socks[-MAX_PEERS:]} == {a[1] for a in link.conn.clients}
+    finally:
+        for s in socks:
+            s.close()
+        link.close()
+
+
+def test_mav_sys_id_reports_the_instance_system_id(vehicle_cfg):
+    from sitl.mavlink_vehicle import instance_system_id
+
+    v = make_sitl(vehicle_cfg, system_id=instance_system_id(2))
+    assert v.params["MAV_SYS_ID"] == 3
