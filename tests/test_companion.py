@@ -401,7 +401,7 @@ async def test_no_autopilot_is_a_connection_timeout(warm_controller):
 
 async def test_offboard_refused_is_retried_then_a_typed_error(vehicle_cfg, warm_controller):
     rig = Rig(vehicle_cfg, warm_controller, command_retries=3)
-    rig.sitl._cmd_do_set_mode = lambda p: (M.MAV_RESULT_DENIED, [])  # this autopilot never agrees
+    rig.sitl.commander.set_mode_command = lambda *p: M.MAV_RESULT_DENIED  # this autopilot never agrees
     await rig.start()
     with pytest.raises(CommandFailed) as err:
         await asyncio.wait_for(rig.task, WAIT_S)
