@@ -136,3 +136,20 @@ def test_sim_log_ulg_reads_back_and_plots(tmp_path):
                           capture_output=True, text=True, timeout=60)
     assert info.returncode == 0, info.stderr
     assert "vehicle_local_position" in info.stdout and "sys_name: pmrac-mav" in info.stdout
+
+
+def test_ulog_messages_become_event_marks(tmp_path):
+    """A companion ULog's phase messages are drawn as labelled event lines by `plot`."""
+    from pmrac_mav.sim.log import FlightLog
+    from pmrac_mav.sim.plot import meta_marks
+
+    f = tmp_path / "m.ulg"
+    with FlightULog(f, columns=("pos_n", "pos_e", "pos_d"), info={"pmrac_controller": "hierarchical"}) as ul:
+        ul.log("phase connecting -> streaming", 0)
+        ul.log("phase streaming -> flying", 0)
+        for i in range(5):
+            ul.write_row(i * 1_000_000, {"pos_n": 0.0, "pos_e": 0.0, "pos_d": -1.0}.get)
+        ul.log("safety hold: position stale", 3_000_000, "ERR")
+    log = FlightLog.load(f)
+    assert log.meta["controller"] == "hierarchical"
+    assert meta_marks(log) == [(0.0, "phase streaming -> flying"), (3.0, "safety hold: position stale")]

@@ -178,8 +178,11 @@ class FlightLog:
                         cols.append(c)
                         arrays.append(np.asarray(data[name][key], dtype=float))
         meta = {k: v for k, v in ul.msg_info_dict.items() if isinstance(v, (str, int, float))}
-        if "pmrac_scenario" in meta:
-            meta["scenario"] = meta.pop("pmrac_scenario")
+        for k in [k for k in meta if k.startswith("pmrac_")]:  # our own info keys, e.g. pmrac_controller
+            meta.setdefault(k[len("pmrac_"):], meta[k])
+        if ul.logged_messages and "events" not in meta:  # e.g. the companion's phase changes
+            meta["events"] = json.dumps([[m.timestamp / 1e6, m.message] for m in ul.logged_messages],
+                                        ensure_ascii=False)
         return cls(np.column_stack(arrays), meta, cols)
 
     @classmethod

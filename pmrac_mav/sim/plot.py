@@ -134,9 +134,13 @@ def meta_marks(log) -> list[tuple[float, str]]:
     import json
 
     try:
-        return [(float(t), str(text)) for t, text in json.loads(str(log.meta["events"]))]
+        marks = [(float(t), str(text)) for t, text in json.loads(str(log.meta["events"]))]
     except (KeyError, ValueError, TypeError):
         return []
+    last: dict[float, str] = {}  # several at one instant (e.g. a start-up sequence): one line, the last label
+    for t, text in marks:
+        last[t] = text
+    return sorted(last.items())
 
 
 def _marks(events) -> list[tuple[float, str]]:
@@ -149,13 +153,24 @@ def _marks(events) -> list[tuple[float, str]]:
     return out
 
 
+LABEL_MAX_CHARS = 40
+
+
 def _events(ax, marks, label: bool = False):
+    x0, x1 = ax.dataLim.intervalx  # the curves are drawn first: their time span
+    span = x1 - x0 if x1 > x0 else 1.0
     for t, text in marks:
         ax.axvline(t, color="0.5", lw=0.8, ls=":", zorder=0)
         if label and text:
-            ax.annotate(text, xy=(t, 1.0), xycoords=("data", "axes fraction"), xytext=(2, -2),
-                        textcoords="offset points", ha="left", va="top", fontsize=7, color="0.2",
-                        zorder=6, bbox={"fc": "white", "ec": "0.7", "lw": 0.5, "alpha": 0.85, "pad": 1.5})
+            if len(text) > LABEL_MAX_CHARS:
+                text = text[:LABEL_MAX_CHARS - 1] + "…"
+            right = t > x0 + 0.7 * span  # late events: label to the left of the line
+            ann = ax.annotate(text, xy=(t, 1.0), xycoords=("data", "axes fraction"),
+                              xytext=(-2 if right else 2, -2), textcoords="offset points",
+                              ha="right" if right else "left", va="top", fontsize=7, color="0.2",
+                              zorder=6, clip_on=True,
+                              bbox={"fc": "white", "ec": "0.7", "lw": 0.5, "alpha": 0.85, "pad": 1.5})
+            ann.set_in_layout(False)  # a long label must not shrink the panels
 
 
 def _line(ax, t, y, label=None, **kw) -> bool:
