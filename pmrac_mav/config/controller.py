@@ -97,6 +97,20 @@ class AdaptiveConfig:
     motor_lag_model: bool = param(
         True, doc="drive predictors with the motor-lag model of the sent thrusts (vehicle tau_m)"
     )
+    allocation_lambda_floor: float = param(
+        0.5, lo=0.05, hi=1.0, doc="floor of the effectiveness the allocator acts on (the estimate itself "
+                                  "keeps lambda_min): a rotor estimated lost gets at most 1/floor of its share"
+    )
+    cancel_bandwidth_rad_s: float = param(
+        0.0, unit="rad/s", lo=0.0, hi=1000.0, doc="low-pass through which θ̂_d,pos enters f_c (0 = off)"
+    )
+    lambda_horizontal_weight: float = param(
+        0.0, lo=0.0, hi=1.0, doc="weight of the horizontal predictor error in the thrust-channel λ̂ law "
+                                 "(0: the collective learns from the vertical channel only)"
+    )
+    vertical_disturbance_leak_1_s: float = param(
+        0.5, unit="1/s", lo=0.0, hi=10.0, doc="leakage of the vertical disturbance estimate θ̂_d,pos,D towards 0"
+    )
 
 
 @dataclass(frozen=True, kw_only=True)
