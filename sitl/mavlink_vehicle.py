@@ -8,9 +8,11 @@ composition of parts a reader can name:
   and loss failsafe, built-in hold/land/take-off) and :mod:`sitl.truth_log`;
 - :mod:`sitl.params` — the parameter table and the MAVLink parameter protocol;
 - :mod:`sitl.streams` — the telemetry table, its one builder and the scheduler;
-- :mod:`sitl.links` — the MAVLink connections;
-- this module — the MAVLink face (message handlers, command translation,
-  HEARTBEAT, forwarding) and the loop that advances time per the clock.
+- :mod:`sitl.links` — the MAVLink connections and their signing;
+- :mod:`sitl.mavlink_services` — command translation, MAVLink FTP answers, version;
+- this module — the MAVLink face (message handlers, HEARTBEAT, forwarding,
+  the offboard setpoint source) and the loop that advances time per the clock;
+  other faces (:mod:`sitl.dds_face`) join the same loop with :meth:`MavlinkVehicle.add_face`.
 
 What it does, as PX4 does it:
 
@@ -28,7 +30,8 @@ What it does, as PX4 does it:
   Reserved parameters must be 0 or NaN.
 - MAVLink 2 signing (``signing_key``; :class:`sitl.links.SignControl`): with a
   key, unsigned, wrongly signed and replayed frames are dropped and counted;
-  ``SETUP_SIGNING`` handled as PX4 does.
+  ``SETUP_SIGNING`` handled as PX4 does. Frames carrying the vehicle's own ids
+  are dropped. MAVLink FTP is answered at once (NAK: no file system).
 - Parameter protocol (:mod:`sitl.params`), telemetry streams on the simulated
   clock (:mod:`sitl.streams`), rates settable with ``SET_MESSAGE_INTERVAL``.
 - Offboard: ``SET_ACTUATOR_CONTROL_TARGET`` (``controls[0..3]`` = motors
@@ -36,7 +39,8 @@ What it does, as PX4 does it:
   attitude ignored (body rates + collective thrust, flown by PX4's rate loop
   and allocation, :mod:`sitl.rate_control`) drive the motors only when armed
   and in OFFBOARD; either stream counts for OFFBOARD entry; entry and loss as
-  in :mod:`sitl.commander`.
+  in :mod:`sitl.commander`. Setpoints come from one source at a time (unlike
+  PX4, which takes them from anyone).
 - Mission protocol stub (count 0), ``TIMESYNC`` answers, forwarding of the
   companion's NAMED_VALUE_FLOAT / DEBUG_FLOAT_ARRAY / STATUSTEXT to the other
   links (so a ground station's tlog records the adaptive estimates).
@@ -46,7 +50,8 @@ What it does, as PX4 does it:
 
 Clocks: :mod:`sitl.clock`. In lockstep an answer to an attitude sample is a
 ``SET_ACTUATOR_CONTROL_TARGET`` whose ``time_usec`` is at least the sample's
-time (or 0); messages that arrive after the answer are handled after the
+time (or 0), or a ``SET_ATTITUDE_TARGET`` whose ``time_boot_ms`` is at least
+the sample's (ms); messages that arrive after the answer are handled after the
 physics advanced, so a run does not depend on how the operating system batches
 datagrams.
 """
