@@ -287,7 +287,6 @@ def test_rates_output_sends_body_rates_and_collective_thrust_with_allocation_ada
     from pmrac_mav.config.controller import ControllerConfig
     from pmrac_mav.config.vehicle import load_vehicle
     from pmrac_mav.controller import Controller
-    from pmrac_mav.model.effectiveness import thrust_to_command
     from pmrac_mav.runtime.companion import layers_for, rates_controller_config, warm_up
 
     veh = load_vehicle("px4_sih_quadx")
@@ -323,13 +322,11 @@ def test_rates_output_sends_body_rates_and_collective_thrust_with_allocation_ada
     assert out and not any(type(m) is MotorCommand for m in core.outbox)
     last = out[-1]
     from pmrac_mav.core import layout as L
-    from pmrac_mav.model.effectiveness import command_to_thrust
 
-    hover = float(thrust_to_command(veh.mass_kg * 9.80665 / 4, ctrl.P[L.P_TMAX], ctrl.P[L.P_THR_FAC]))
-    assert 0.5 * hover < last.thrust <= 1.0  # climbing: above the hover command
-    # normalised as PX4 does: the per-motor command giving T_c / 4 through the thrust curve
-    assert 4 * command_to_thrust(last.thrust, ctrl.P[L.P_TMAX], ctrl.P[L.P_THR_FAC]) == \
-        pytest.approx(ctrl.S[L.S_TC], rel=1e-9)
+    hover = veh.mass_kg * 9.80665 / (4 * ctrl.P[L.P_TMAX])
+    assert 0.5 * hover < last.thrust <= 1.0  # climbing: above the hover thrust
+    # normalised as PX4 reads it: thrust relative to the maximum, T_c / (4 T_max)
+    assert last.thrust == pytest.approx(ctrl.S[L.S_TC] / (4 * ctrl.P[L.P_TMAX]), rel=1e-9)
     assert last.rates[0] < -0.1 and all(math.isfinite(r) for r in last.rates)
     np.testing.assert_allclose(ctrl.estimates().lambda_hat, np.ones(4), atol=1e-9)  # adaptive allocation off
     assert layers_for("rates-mavlink") == ["position (P-MRAC: disturbance estimate)", "attitude"]

@@ -423,6 +423,8 @@ def cmd_run(args) -> int:
                "flight_sim_s": result.flight_sim_s, "flight_wall_s": result.flight_wall_s,
                "flight_realtime_factor": result.flight_realtime_factor, "t0_s": result.t0_s,
                "estimates_final": result.estimates, "peak_rss_mb": peak_rss_mb(), **link_figures(link)}
+    if "foreign_datagrams" in summary:  # dropped by the peer lock before any decoding or signature check
+        summary["counters"]["foreign_address"] = summary["foreign_datagrams"]
     if args.stats:
         try:
             Path(args.stats).parent.mkdir(parents=True, exist_ok=True)
@@ -685,11 +687,15 @@ def cmd_fly(args) -> int:
 def _fly_px4(args) -> int:
     """``fly --autopilot px4``: real PX4 SITL (PX4_SITL_DIR) with its own controllers on this project's
     plant (:func:`sitl.px4_hil.flight.fly_px4`); no companion."""
+    if args.output:
+        from .fly_px4 import fly_px4_command  # the companion through real PX4 on the plant
+
+        return fly_px4_command(args)
     from ..config.scenario import load_scenario
     from ..resources import find_scenario
 
-    if args.output or args.signing_key:
-        raise ValueError("--autopilot px4 flies PX4's own controllers: --output and --signing-key do not apply")
+    if args.signing_key:
+        raise ValueError("--autopilot px4 without --output flies PX4's own controllers: --signing-key does not apply")
     from sitl.px4_hil.flight import fly_px4
     from sitl.px4_hil.simulator import HilError
 
@@ -731,7 +737,8 @@ def _add_fly(sub) -> None:
                    "(see 'pmrac-mav run --help')")
     p.add_argument("--autopilot", default="sitl", metavar="NAME",
                    help="sitl (default: the bundled PX4-like SITL and the companion) or px4 (real PX4 SITL from "
-                        "PX4_SITL_DIR with PX4's own controllers on this project's plant, no companion)")
+                        "PX4_SITL_DIR on this project's plant: PX4's own controllers, or with --output "
+                        "actuators-dds|rates-mavlink the companion through PX4; MICROXRCE_AGENT for DDS)")
     _add_signing(p)
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")

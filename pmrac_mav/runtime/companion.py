@@ -217,14 +217,13 @@ def layers_for(output: str) -> list[str]:
 
 def rates_thrust(ctrl) -> tuple[tuple, float]:
     """(body-rate command w_c in rad/s, collective thrust 0..1) of the controller's last inner step, for
-    ``--output rates-mavlink``. The thrust is PX4's normalised collective: the motor command that gives
-    T_c / 4 on each rotor through the vehicle's thrust curve (THR_MDL_FAC model)."""
+    ``--output rates-mavlink``. The thrust is PX4's normalised collective: thrust relative to the
+    maximum, T_c / (4 T_max) (PX4's THR_MDL_FAC model turns relative thrust into the motor signal)."""
     from ..core import layout as L
-    from ..model.effectiveness import thrust_to_command
 
     S, P = ctrl.S, ctrl.P
     w = (float(S[L.S_WC]), float(S[L.S_WC + 1]), float(S[L.S_WC + 2]))
-    thrust = float(thrust_to_command(S[L.S_TC] / 4.0, P[L.P_TMAX], P[L.P_THR_FAC]))
+    thrust = min(max(float(S[L.S_TC]) / (4.0 * float(P[L.P_TMAX])), 0.0), 1.0)
     return w, thrust
 
 

@@ -52,6 +52,8 @@ DEFAULT_CONNECT_URL = "udpout:127.0.0.1:18570"
 DEFAULT_TIMEOUT_S = 10.0
 DEFAULT_RETRIES = 5
 PROFILE_TICK_S = 0.1
+CLOCK_WAIT_S = 3.0
+"""How long ``profile play`` waits for the vehicle's clock before falling back to the wall clock."""
 
 
 class InjectError(RuntimeError):
@@ -78,6 +80,18 @@ class Injector:
     def vehicle_time_s(self) -> float | None:
         """The vehicle's clock (s since its boot), None if unknown."""
         return None
+
+    async def wait_vehicle_clock(self, timeout_s: float) -> bool:
+        """Wait up to ``timeout_s`` for :meth:`vehicle_time_s` to be known; False if it is not."""
+        deadline = time.monotonic() + timeout_s
+        while self.vehicle_time_s() is None:
+            if not self.has_vehicle_clock or time.monotonic() > deadline:
+                return False
+            await asyncio.sleep(0.01)
+        return True
+
+    has_vehicle_clock = False
+    """True if the backend reads the vehicle's clock (pymavlink: from its telemetry)."""
 
     def vehicle_armed(self) -> bool | None:
         return None
@@ -119,6 +133,8 @@ def _check_motor(motor: int) -> None:
 # --------------------------------------------------------------------------- pymavlink
 class PymavlinkInjector(Injector):
     """Injection over a :class:`PymavlinkTransport` (or any transport, for tests)."""
+
+    has_vehicle_clock = True
 
     def __init__(self, url: str | None = None, *, transport=None, timeout_s: float = DEFAULT_TIMEOUT_S,
                  retries: int = DEFAULT_RETRIES, target_system: int = 0, signing_key: bytes | None = None):
@@ -376,6 +392,7 @@ async def play_profile(events, injector: Injector, *, start: str = "now", delay_
             await asyncio.sleep(0.05)
     elif start != "now":
         raise InjectError(f"start must be 'now' or 'arm', got {start!r}")
+    await injector.wait_vehicle_clock(CLOCK_WAIT_S)  # profile time on the vehicle's clock when it has one
     t0 = now() + delay_s
     end = profile_end_s(events)
     sent = 0
@@ -383,33 +400,45 @@ async def play_profile(events, injector: Injector, *, start: str = "now", delay_
     say(f"{len(events)} events over {end:g} s (vehicle clock: {injector.vehicle_time_s() is not None})")
     times = sorted({ev.t_s for ev in events})
     next_t = 0.0
+    t_prev = -math.inf
+
+    async def apply(want: dict) -> int:
+        n = 0
+        for i in range(4):
+            if abs(want["eff"][i] - cur["eff"][i]) > 1e-4:
+                await injector.motor_efficiency(i + 1, want["eff"][i])
+                n += 1
+            if want["off"][i] != cur["off"][i]:
+                await injector.motor_failure(i + 1, want["off"][i])
+                n += 1
+        if want["turb"] != cur["turb"]:
+            if want["turb"][0] != cur["turb"][0]:
+                await injector.set_param_float("SIM_WIND_TURB", min(want["turb"][0], 20.0))
+                n += 1
+            await injector.set_param_float("SIM_WIND_TC", min(max(want["turb"][1], 0.01), 600.0))
+            n += 1
+        (s1, d1), (s0, d0) = want["wind"], cur["wind"]
+        if abs(s1 - s0) > 1e-3 or (s1 > 1e-3 and abs((d1 - d0 + 180.0) % 360.0 - 180.0) > 0.1):
+            await injector.wind(s1, d1)
+            n += 2
+        return n
+
     while True:
         t = now() - t0
         if t >= next_t:
             upcoming = [x for x in times if x > t + 1e-9]
             next_t = min([t + tick_s] + upcoming[:1])
-            want = profile_state(events, t)
-            for i in range(4):
-                if abs(want["eff"][i] - cur["eff"][i]) > 1e-4:
-                    await injector.motor_efficiency(i + 1, want["eff"][i])
-                    sent += 1
-                if want["off"][i] != cur["off"][i]:
-                    await injector.motor_failure(i + 1, want["off"][i])
-                    sent += 1
-            if want["turb"] != cur["turb"]:
-                if want["turb"][0] != cur["turb"][0]:
-                    await injector.set_param_float("SIM_WIND_TURB", min(want["turb"][0], 20.0))
-                    sent += 1
-                await injector.set_param_float("SIM_WIND_TC", min(max(want["turb"][1], 0.01), 600.0))
-                sent += 1
-            (s1, d1), (s0, d0) = want["wind"], cur["wind"]
-            if abs(s1 - s0) > 1e-3 or (s1 > 1e-3 and abs((d1 - d0 + 180.0) % 360.0 - 180.0) > 0.1):
-                await injector.wind(s1, d1)
-                sent += 2
-            if want != cur:
-                say(f"t={t:6.2f}s eff={np.round(want['eff'], 3).tolist()} off={want['off']} "
-                    f"wind={s1:.2f} m/s from {d1:.0f} deg")
-            cur = want
+            # every event instant crossed since the last tick, then now: a late tick (a slow start, a
+            # stalled loop) still sends an off/on pair that both fell between two ticks
+            for tc in [x for x in times if t_prev < x <= t] + [t]:
+                want = profile_state(events, tc)
+                sent += await apply(want)
+                if want != cur:
+                    (s1, d1) = want["wind"]
+                    say(f"t={tc:6.2f}s eff={np.round(want['eff'], 3).tolist()} off={want['off']} "
+                        f"wind={s1:.2f} m/s from {d1:.0f} deg")
+                cur = want
+            t_prev = t
             if t > end:
                 return sent
         if wall_timeout_s is not None and time.monotonic() - wall0 > wall_timeout_s:
