@@ -12,7 +12,14 @@ One iteration per 4 ms of simulated time (sample ``k``, plant time
    until the first answer each sample waits only ``boot_wait_s`` (5 ms), then
    steps with the motors stopped; from the first answer on the loop is in
    lockstep and waits up to ``answer_timeout_s`` — no answer by then is an
-   error (PX4 frozen or dead), not a silent step;
+   error (PX4 frozen or dead), not a silent step. With ``hold_last`` (paced
+   runs only) a sample PX4 has not answered by the end of its wall-clock
+   slot steps with PX4's last outputs held, as real motors do: PX4 answers
+   only when its ``actuator_outputs`` change, and with an offboard
+   controller commanding the motors directly (``actuator_motors`` over DDS)
+   that is at the controller's rate, not at every sample -- strict lockstep
+   would wait for a command that waits for the next sample. PX4 silent for
+   ``answer_timeout_s`` is still an error; such a run is not repeatable;
 4. ``controls[n]`` (PX4 output n = ``CA_ROTORn``, 0..1) goes to vehicle rotor
    ``rotor_map[n]`` through the vehicle's thrust curve; disarmed
    (``mode & 128 == 0``) means all motors stopped; a non-finite control is a
@@ -67,6 +74,7 @@ from .messages import ARMED_FLAG, LOCKSTEP_FLAG, M, HilCodec
 from .sensors import SAMPLE_PERIOD_US, HilNoise, HilSensors
 
 BOOT_WAIT_S = 0.005
+HOLD_MIN_WAIT_S = 0.0005
 DEFAULT_ANSWER_TIMEOUT_S = 10.0
 DEFAULT_FIRST_ANSWER_TIMEOUT_S = 120.0
 DEFAULT_CONNECT_TIMEOUT_S = 60.0
@@ -95,6 +103,7 @@ class HilOptions:
     inject_url: str | None = DEFAULT_INJECT_URL
     timeline_start: str = "arm"                # "arm": first armed answer; "boot": t = 0
     timeline_delay_s: float = 0.0
+    hold_last: bool = False                    # paced: step on the wall clock, PX4's last outputs held
 
     def __post_init__(self):
         if not (isinstance(self.port, int) and 0 <= self.port <= 65535):   # 0: any free port (tests)
@@ -109,6 +118,8 @@ class HilOptions:
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0.0):
                 raise ValueError(f"{name} must be > 0, got {v!r}")
+        if self.hold_last and self.speed is None:
+            raise ValueError("holding PX4's last outputs needs a paced run (a speed), not a free-running one")
         if self.timeline_start not in ("arm", "boot"):
             raise ValueError(f"timeline start must be 'arm' or 'boot', got {self.timeline_start!r}")
 
@@ -395,6 +406,7 @@ class HilSimulator:
         self.port = self.opt.port
         self._inject_stats: dict = {}
         self.wait_s = 0.0          # wall time spent waiting for PX4's answers (lockstep phase)
+        self._wall_answer = None   # wall time of PX4's last HIL_ACTUATOR_CONTROLS
         self.trace: list = []      # (t_s, N, E, D, armed) at LOG_RATE_HZ, truth
 
     # ------------------------------------------------------------------ helpers
@@ -553,12 +565,17 @@ class HilSimulator:
         sock = self._sock
         timeout = self.opt.answer_timeout_s if self.engaged else self.opt.boot_wait_s
         deadline = sent + timeout
+        hold = self.engaged and self.opt.hold_last
+        if hold:   # until the end of this sample's wall-clock slot (pacing), then PX4's last outputs hold
+            slot_end = self.wall_engaged + (self.t_s + SAMPLE_S - self.k_engaged * SAMPLE_S) / self.opt.speed
+            deadline = max(slot_end, sent + HOLD_MIN_WAIT_S)
         while True:
             for msg in self._drain():
                 if msg.get_type() != "HIL_ACTUATOR_CONTROLS":
                     self.stats["rx_" + msg.get_type()] += 1
                     continue
                 self.stats["answers"] += 1
+                self._wall_answer = time.monotonic()
                 self._take_controls(msg)
                 if msg.time_usec >= t_us:
                     if not self.engaged:
@@ -582,6 +599,9 @@ class HilSimulator:
                 return None
             now = time.monotonic()
             if now >= deadline:
+                if hold and now - (self._wall_answer or self.wall_engaged) < self.opt.answer_timeout_s:
+                    self.stats["held_samples"] += 1
+                    return False
                 if self.engaged:
                     raise HilError(f"PX4 stopped answering: no HIL_ACTUATOR_CONTROLS for "
                                    f"{self.opt.answer_timeout_s:g} s at PX4 time {t_us} us (PX4 frozen or dead)")
@@ -683,6 +703,7 @@ class HilSimulator:
             "px4_lockstep_flag": self.lockstep_flag,
             "first_armed_s": self.first_armed_s,
             "stale_answers": int(self.stats["stale_answers"]),
+            "held_samples": int(self.stats["held_samples"]),
             "malformed_frames": int(self.codec.bad_frames),
             "nonfinite_controls": int(self.stats["nonfinite_controls"]),
             "clamped_controls": int(self.stats["clamped_controls"]),
