@@ -51,7 +51,7 @@ from pmrac_mav.link.dds.participant import Participant
 from pmrac_mav.link.transport import PX4_MODE_OFFBOARD, mavlink, px4_mode
 
 from .clock import LockstepClock, RealTimeClock
-from .commander import as_int, finite
+from .commander import as_int
 from .core import SitlOptions, VehicleCore
 
 M = mavlink

@@ -67,6 +67,36 @@ def agent_binary(path: str | os.PathLike | None = None) -> Path:
     return p
 
 
+def instance_free(n: int) -> bool:
+    """No PX4 SITL instance ``n`` runs here (its lock file is not held; its MAVLink ports are free)."""
+    import fcntl
+    import socket
+
+    lock = Path(f"/tmp/px4_lock-{n}")
+    if lock.exists():
+        try:
+            with open(lock, "a") as fh:
+                fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                fcntl.flock(fh, fcntl.LOCK_UN)
+        except OSError:
+            return False
+    for port in (14580 + n, 18570 + n):
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sk:
+            try:
+                sk.bind(("127.0.0.1", port))
+            except OSError:
+                return False
+    return True
+
+
+def free_instance(first: int = 10, last: int = 60) -> int:
+    """The first PX4 SITL instance number in ``first..last`` that nobody uses."""
+    for n in range(first, last + 1):
+        if instance_free(n):
+            return n
+    raise Px4NotAvailable(f"every PX4 SITL instance {first}..{last} is in use")
+
+
 def _end(proc: subprocess.Popen | None, timeout_s: float = 5.0) -> None:
     if proc is None or proc.poll() is not None:
         return
