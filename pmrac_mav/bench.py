@@ -36,6 +36,9 @@ TARGETS = {
     "lockstep_rtf": 5.0,
     "latency_p50_us": 100.0,
     "latency_p99_us": 1000.0,
+    "dds_lockstep_rtf": 1.0,
+    "dds_latency_p50_us": 200.0,
+    "dds_latency_p99_us": 2000.0,
 }
 
 
@@ -180,14 +183,21 @@ def bench_mavlink(scenario: str = DEFAULT_SCENARIO) -> dict | None:
     return run_mavlink_benchmark(scenario)
 
 
+def bench_dds(scenario: str = DEFAULT_SCENARIO) -> dict | None:
+    """Lockstep uXRCE-DDS real-time factor and companion latency (None without the dds extra)."""
+    from .link.dds.bench import run_dds_benchmark
+    return run_dds_benchmark(scenario)
+
+
 def run_bench(reps: int = DEFAULT_REPS, calls: int = DEFAULT_CALLS, scenario: str = DEFAULT_SCENARIO,
-              mavlink: bool = True, rotorpy: bool = True, say=None) -> dict:
+              mavlink: bool = True, rotorpy: bool = True, say=None, dds: bool | None = None) -> dict:
     """All benchmarks; ``say`` (optional) gets one progress line per stage with its wall time."""
     from .jit import JIT_ENABLED
 
     say = say or (lambda text: None)
+    dds = mavlink if dds is None else dds  # both are multi-process flights; --no-mavlink skips both
     stages = ["controller", "plant", "closed_loop", "startup"] + (["rotorpy"] if rotorpy else []) + (
-        ["mavlink"] if mavlink else [])
+        ["mavlink"] if mavlink else []) + (["dds"] if dds else [])
     t_start = time.perf_counter()
     if JIT_ENABLED:
         from .jit import is_cached
@@ -213,6 +223,7 @@ def run_bench(reps: int = DEFAULT_REPS, calls: int = DEFAULT_CALLS, scenario: st
     if res["rotorpy"]:
         res["rotorpy"]["ratio"] = res["closed_loop"]["rtf_median"] / res["rotorpy"]["rtf"]
     res["mavlink"] = stage("mavlink", bench_mavlink, scenario) if mavlink else None
+    res["dds"] = stage("dds", bench_dds, scenario) if dds else None
     say(f"done in {time.perf_counter() - t_start:.0f} s")
     res["targets"] = _check_targets(res)
     return res
@@ -234,6 +245,11 @@ def _check_targets(res: dict) -> dict:
     if "latency_p50_us" in m:
         checks["latency_p50_us"] = (m["latency_p50_us"], "<=")
         checks["latency_p99_us"] = (m["latency_p99_us"], "<=")
+    d = res.get("dds") or {}
+    if "lockstep_rtf" in d:
+        checks["dds_lockstep_rtf"] = (d["lockstep_rtf"], ">=")
+        checks["dds_latency_p50_us"] = (d["latency_p50_us"], "<=")
+        checks["dds_latency_p99_us"] = (d["latency_p99_us"], "<=")
     out = {}
     for k, (v, op) in checks.items():
         bar = TARGETS[k]
@@ -269,6 +285,11 @@ def format_table(res: dict) -> str:
             lines.append(f"MAVLink {k}: {v:.4g}" if isinstance(v, float) else f"MAVLink {k}: {v}")
     else:
         lines.append("MAVLink lockstep benchmark: not available")
+    if res.get("dds"):
+        from .link.dds.bench import format_result as dds_format
+        lines.append(dds_format(res["dds"]))
+    else:
+        lines.append("DDS lockstep benchmark: skipped or not available (pip install 'pmrac-mav[dds]')")
     lines.append("")
     lines.append("targets:")
     for k, t in res["targets"].items():
@@ -280,7 +301,8 @@ def cmd_bench(args) -> int:
     say = (lambda text: None) if args.quiet else (
         lambda text: print(f"pmrac-mav bench: {text}", file=sys.stderr, flush=True))
     res = run_bench(reps=args.reps, calls=args.calls, scenario=args.scenario,
-                    mavlink=not args.no_mavlink, rotorpy=not args.no_rotorpy, say=say)
+                    mavlink=not args.no_mavlink, rotorpy=not args.no_rotorpy, say=say,
+                    dds=False if (args.no_dds or args.no_mavlink) else None)
     print(json.dumps(res) if args.json else format_table(res))
     return 0
 
@@ -292,7 +314,8 @@ def add_subcommand(sub) -> None:
     b.add_argument("--calls", type=int, default=DEFAULT_CALLS,
                    help=f"individually timed calls per step benchmark (default {DEFAULT_CALLS})")
     b.add_argument("--scenario", default=DEFAULT_SCENARIO, help=f"closed-loop scenario (default {DEFAULT_SCENARIO})")
-    b.add_argument("--no-mavlink", action="store_true", help="skip the multi-process MAVLink benchmark")
+    b.add_argument("--no-mavlink", action="store_true", help="skip the multi-process MAVLink benchmark (and the DDS one)")
     b.add_argument("--no-rotorpy", action="store_true", help="skip the RotorPy comparison")
+    b.add_argument("--no-dds", action="store_true", help="skip the multi-process uXRCE-DDS benchmark")
     b.add_argument("-q", "--quiet", action="store_true", help="no progress lines on stderr")
     b.set_defaults(func=cmd_bench)
