@@ -23,7 +23,7 @@ from sitl.px4_hil import airframe as af
 from sitl.px4_hil.messages import HilCodec
 from sitl.px4_hil.sensors import (FIELDS_BARO, FIELDS_IMU, FIELDS_MAG, HOME_ALT_M, HOME_LAT_DEG, HOME_LON_DEG,
                                   MAG_STRENGTH_GAUSS, HilNoise, HilSensors)
-from sitl.px4_hil.simulator import HilOptions, HilSimulator, from_scenario
+from sitl.px4_hil.simulator import HilError, HilOptions, HilSimulator, from_scenario
 
 DATA = Path(__file__).resolve().parents[1] / "pmrac_mav" / "data"
 VEHICLE = load_vehicle(DATA / "vehicles" / "px4_sih_quadx.toml")
@@ -134,8 +134,9 @@ class FakePx4:
     ``silent`` ones with HIL_ACTUATOR_CONTROLS (armed, hover thrust + altitude PD on the barometer)."""
 
     def __init__(self, port: int, *, silent: int = 12, alt_ref_m: float = 1.0, stop_after: int | None = None,
-                 nan_at: tuple = (), garbage: bool = False, pause_at: int | None = None):
+                 nan_at: tuple = (), garbage: bool = False, pause_at: int | None = None, answer_every: int = 1):
         self.port, self.silent, self.alt_ref = port, silent, alt_ref_m
+        self.answer_every = answer_every
         self.stop_after, self.nan_at, self.garbage = stop_after, set(nan_at), garbage
         self.pause_at, self.paused, self.resume = pause_at, threading.Event(), threading.Event()
         self.sensor_times: list[int] = []
@@ -199,6 +200,8 @@ class FakePx4:
                         if self.garbage or n <= self.silent:
                             continue
                         if self.stop_after is not None and n > self.stop_after:
+                            continue
+                        if n % self.answer_every:
                             continue
                         if n == self.pause_at:
                             self.paused.set()
@@ -392,6 +395,31 @@ def test_same_answers_same_flight(tmp_path):
         assert sim.summary()["unanswered_boot_samples"] == 2
         logs.append(log.read_text())
     assert logs[0] == logs[1] and len(logs[0].splitlines()) == 76
+
+
+def test_hold_last_steps_on_the_wall_clock_when_px4_answers_at_a_lower_rate(tmp_path):
+    """PX4 fed by an offboard controller answers only when that controller commands (here every 3rd
+    sample): with hold_last the paced plant holds the last outputs in between; PX4 falling silent is
+    still an error; a free-running run cannot hold."""
+    sc = load_scenario(_scenario_file(tmp_path))
+    with pytest.raises(ValueError, match="paced run"):
+        HilOptions(speed=None, hold_last=True)
+    sim = from_scenario(sc, options=HilOptions(port=0, speed=4.0, duration_s=1.2, boot_wait_s=0.5, inject_url=None,
+                                               timeline_start="boot", hold_last=True, answer_timeout_s=2.0))
+    fake = FakePx4(sim.listen(), silent=2, answer_every=3).start()
+    t0 = time.monotonic()
+    sim.run()
+    fake.thread.join(10)
+    s = sim.summary()
+    assert s["simulated_s"] == pytest.approx(1.2)
+    assert 80 <= s["answers"] <= 110 and s["held_samples"] >= 180, s     # 300 samples, a third answered
+    assert time.monotonic() - t0 < 20.0
+    sim = from_scenario(sc, options=HilOptions(port=0, speed=4.0, duration_s=5.0, boot_wait_s=0.5, inject_url=None,
+                                               timeline_start="boot", hold_last=True, answer_timeout_s=0.5))
+    fake = FakePx4(sim.listen(), silent=2, stop_after=60).start()
+    with pytest.raises(HilError, match="PX4 stopped answering"):
+        sim.run()
+    fake.thread.join(10)
 
 
 def _fake_px4_build(tmp_path, body: str) -> Path:
