@@ -123,18 +123,52 @@ def cmd_sim(args) -> int:
 
 
 def compare(scenario_path, adaptive=DEFAULT_ADAPTIVE, controller_path=None, parametrisation=None,
-            seed=None, duration_s=None):
-    """Run the baseline and each adaptive architecture; returns ({arch: json}, {arch: SimResult}, scenario)."""
+            seed=None, duration_s=None, reference_run=True):
+    """Run the baseline and each adaptive architecture; returns ({arch: json}, {arch: SimResult}, scenario).
+
+    With ``reference_run`` each architecture also flies the scenario without
+    its events (same seed): ``event_deviation_m`` is the peak of the
+    difference of the two position-error histories after the first event
+    (what the events cost, not what the manoeuvre costs).
+    """
+    from dataclasses import replace
+
+    from .sim.metrics import event_deviation
     from .sim.runner import result_json, simulate
 
     sc, cfg = _load(scenario_path, controller_path, parametrisation, seed)
     results = {}
     out = {}
+    t_ev = min((e.t_s for e in sc.events), default=None)
     for arch in ("baseline", *adaptive):
         r = simulate(sc, arch, cfg, duration_s=duration_s)
         results[arch] = r
         out[arch] = result_json(r)
+        dev = None
+        if reference_run and sc.events:
+            r0 = simulate(replace(sc, events=()), arch, cfg, duration_s=duration_s)
+            dev = event_deviation(r.log, r0.log, t_ev)
+        out[arch]["event_deviation_m"] = dev
     return out, results, sc
+
+
+def compare_suite(path, adaptive=DEFAULT_ADAPTIVE, controller_path=None, parametrisation=None,
+                  seed=None, duration_s=None):
+    """:func:`compare` on every ``*.toml`` scenario of a directory (sorted); {name: out}."""
+    files = sorted(Path(path).glob("*.toml"))
+    if not files:
+        raise CliError(f"{path}: no scenario files (*.toml) in this directory")
+    suite = {}
+    for f in files:
+        out, _, sc = compare(str(f), adaptive, controller_path, parametrisation, seed, duration_s)
+        suite[sc.name] = {"description": sc.description, "results": out}
+    return suite
+
+
+def _crash_text(j) -> str:
+    if not j["crashed"]:
+        return "no"
+    return f"{j['crash_reason']} at {j['crash_t_s']:.2f} s"
 
 
 def compare_table(out: dict) -> str:
@@ -142,19 +176,22 @@ def compare_table(out: dict) -> str:
     base = out["baseline"]
     head = ["metric"] + archs + [f"{a}/baseline" for a in archs if a != "baseline"]
     rows = []
-    for m in SCALAR_METRICS + ("crashed",):
-        row = [m] + [_fmt(out[a][m]) for a in archs]
+    for m in SCALAR_METRICS + ("event_deviation_m", "thrust_cmd_std_n", "sat_low_frac", "sat_high_frac",
+                               "tilt_limited_frac"):
+        row = [m] + [_fmt(out[a].get(m)) for a in archs]
         for a in archs:
             if a == "baseline":
                 continue
-            b, v = base[m], out[a][m]
+            b, v = base.get(m), out[a].get(m)
             if isinstance(b, bool) or b is None or v is None or isinstance(v, bool) or b == 0:
                 row.append("-")
             else:
                 row.append(f"{v / b:.2f}")
         rows.append(row)
-    for m in ("lambda_true_final", "lambda_hat_final", "lambda_err_max_after_5s", "theta_d_pos_hat_final_n"):
-        rows.append([m] + [_fmt(out[a][m]) for a in archs] + ["" for a in archs if a != "baseline"])
+    rows.append(["crashed"] + [_crash_text(out[a]) for a in archs] + ["" for a in archs if a != "baseline"])
+    for m in ("lambda_true_final", "lambda_hat_mean10", "collective_hat_mean10", "pattern_hat_mean10",
+              "lambda_err_max_after_5s", "theta_d_pos_mean10_n"):
+        rows.append([m] + [_fmt(out[a].get(m)) for a in archs] + ["" for a in archs if a != "baseline"])
     widths = [max(len(str(r[i])) for r in [head] + rows) for i in range(len(head))]
     lines = ["  ".join(str(c).ljust(w) for c, w in zip(head, widths))]
     lines.append("  ".join("-" * w for w in widths))
@@ -175,9 +212,37 @@ def compare_markdown(name: str, out: dict) -> str:
         lines.append(
             f"| {name} | {arch} | {_fmt(j['post_event_peak_m'])}{ratio('post_event_peak_m')} "
             f"| {_fmt(j['pos_err_rms_m'])}{ratio('pos_err_rms_m')} | {_fmt(j['settle_s'])} "
-            f"| {_fmt(j['lambda_hat_final'])} | {_fmt(j['lambda_err_max_after_5s'])} "
-            f"| {_fmt(j['theta_d_pos_hat_final_n'])} "
-            f"| {100 * j['motor_saturation_frac']:.1f} % | {_fmt(j['crashed'])} |")
+            f"| {_fmt(j['lambda_hat_mean10'])} | {_fmt(j['lambda_err_max_after_5s'])} "
+            f"| {_fmt(j['theta_d_pos_mean10_n'])} "
+            f"| {100 * j['motor_saturation_frac']:.1f} % | {_crash_text(j)} |")
+    return "\n".join(lines)
+
+
+SUITE_MD_HEAD = ("| scenario | controller | peak (m) | RMS (m) | event deviation (m) | thrust cmd std (N) "
+                 "| at 0 N | collective (10 s) | pattern (10 s) | crashed |\n"
+                 "|---|---|---|---|---|---|---|---|---|---|")
+
+
+def compare_suite_markdown(suite: dict) -> str:
+    """The README table of a scenario suite: baseline vs each adaptive architecture."""
+    lines = [SUITE_MD_HEAD]
+    for name, entry in suite.items():
+        out = entry["results"]
+        base = out["baseline"]
+        for arch, j in out.items():
+            def r(m):
+                b, v = base.get(m), j.get(m)
+                if arch == "baseline" or not b or v is None or base["crashed"] or j["crashed"]:
+                    return ""
+                return f" ({v / b:.2f}×)"
+            pat = j.get("pattern_hat_mean10")
+            lines.append(
+                f"| {name} | {arch} | {_fmt(j['pos_err_peak_m'])}{r('pos_err_peak_m')} "
+                f"| {_fmt(j['pos_err_rms_m'])}{r('pos_err_rms_m')} "
+                f"| {_fmt(j.get('event_deviation_m'))}{r('event_deviation_m')} "
+                f"| {_fmt(j['thrust_cmd_std_n'])} | {100 * j['sat_low_frac']:.1f} % "
+                f"| {_fmt(j.get('collective_hat_mean10'))} "
+                f"| {_fmt([round(x, 3) for x in pat]) if pat else '-'} | {_crash_text(j)} |")
     return "\n".join(lines)
 
 
@@ -186,6 +251,21 @@ def cmd_compare(args) -> int:
 
     adaptive = tuple(args.adaptive) if args.adaptive else DEFAULT_ADAPTIVE
     _check_output_paths(plot_dir=args.plot)
+    if Path(args.scenario).is_dir():
+        if args.plot:
+            raise CliError("--plot takes one scenario file, not a directory")
+        suite = compare_suite(args.scenario, adaptive, args.config, args.parametrisation, args.seed,
+                              args.duration)
+        if args.json:
+            print(json.dumps(suite))
+        elif args.markdown:
+            print(compare_suite_markdown(suite))
+        else:
+            for name, entry in suite.items():
+                print(f"scenario {name}: {entry['description']}".rstrip(": "))
+                print(compare_table(entry["results"]))
+                print()
+        return EXIT_OK
     out, results, sc = compare(args.scenario, adaptive, args.config, args.parametrisation, args.seed,
                                args.duration)
     if args.json:

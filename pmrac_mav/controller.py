@@ -27,6 +27,16 @@ from .core.step import inner_step, outer_step
 from .model import effectiveness as eff
 
 
+#: Floor of the effectiveness the allocator acts on (the estimate itself keeps
+#: ``lambda_min``): a rotor estimated as lost still gets at most 1/0.5 of its
+#: nominal share, so it keeps being commanded and shows when it works again.
+ALLOC_LAMBDA_FLOOR = 0.5
+#: Bandwidth (rad/s) of the low-pass through which θ̂_d,pos enters f_c.
+CANCEL_BANDWIDTH_RAD_S = 0.0
+#: Band (N) around the filtered θ̂_d,pos inside which its changes are filtered.
+CANCEL_NOISE_BAND_N = 0.3
+
+
 class ControllerError(ValueError):
     """A controller cannot be built for this vehicle/configuration."""
 
@@ -104,7 +114,11 @@ def build_parameters(vehicle: VehicleConfig, config: ControllerConfig, architect
     put(L.P_G_D_ATT, a.gamma_theta_d)
     put(L.P_G_L_ATT, a.gamma_lambda)
     put(L.P_G_AP_POS, p.gamma_theta_ap)
-    put(L.P_G_D_POS, p.gamma_theta_d)
+    # Γ_d,pos acts per unit mass²: θ̂_d/m (the disturbance acceleration) then
+    # adapts at the same rate on every vehicle (√Γ/m would otherwise set the
+    # estimator's natural frequency, doubling it on a 0.5 kg quad and making
+    # it ring at the outer-loop rate).  The default vehicle has m = 1 kg.
+    put(L.P_G_D_POS, np.asarray(p.gamma_theta_d, dtype=float) * vehicle.mass_kg ** 2)
     put(L.P_G_L_POS, p.gamma_lambda)
     put(L.P_AP_MAX_ATT, a.theta_ap_max)
     put(L.P_D_MAX_ATT, a.theta_d_max)
@@ -120,6 +134,9 @@ def build_parameters(vehicle: VehicleConfig, config: ControllerConfig, architect
     put(L.P_EMOD, ad.e_mod)
     put(L.P_DT_MIN, config.dt_min_s)
     put(L.P_DT_MAX, config.dt_max_s)
+    put(L.P_ALLOC_LMIN, getattr(ad, "allocation_lambda_floor", ALLOC_LAMBDA_FLOOR))
+    put(L.P_CANCEL_W, getattr(ad, "cancel_bandwidth_rad_s", CANCEL_BANDWIDTH_RAD_S))
+    put(L.P_CANCEL_DZ, getattr(ad, "cancel_noise_band_n", CANCEL_NOISE_BAND_N))
     put(L.P_ARCH, ARCHITECTURES.index(architecture))
     put(L.P_PARAM, PARAMETRISATIONS.index(ad.parametrisation))
     return P
@@ -158,6 +175,9 @@ class Estimates:
     e_att_rad_s: np.ndarray         # attitude predictor error (w - ŵ)
     allocation_fallbacks: int
     rejected_inputs: int
+    collective_hat: float = 1.0     # mean of diag(Λ̂): thrust effectiveness, mass-ambiguous in hover
+    pattern_hat: np.ndarray = None  # diag(Λ̂) / collective: per-rotor pattern (observable from torques)
+    allocation_static_steps: int = 0  # inner steps allocated with the static mixer (infeasible demand)
 
     def as_dict(self) -> dict:
         return {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in self.__dict__.items()}
@@ -257,6 +277,13 @@ class Controller:
         def g(i, n):
             return S[i:i + n].copy()
 
+        # In hover a uniform efficiency loss and an added mass (or a steady
+        # vertical force) are the same thing to the thrust channel: the mean
+        # of λ̂ is reported as a collective, mass-ambiguous effectiveness, and
+        # the per-rotor pattern (what the torques observe) separately.
+        lam = g(L.S_LAM_HAT, 4)
+        coll = float(lam.mean())
+
         return Estimates(
             lambda_hat=g(L.S_LAM_HAT, 4),
             lambda_att=g(L.S_LAM_ATT, 4),
@@ -269,4 +296,7 @@ class Controller:
             e_att_rad_s=g(L.S_E_ATT, 3),
             allocation_fallbacks=int(S[L.S_FALLBACKS]),
             rejected_inputs=int(S[L.S_REJECTED]),
+            collective_hat=coll,
+            pattern_hat=lam / coll if coll > 0.0 else np.ones(4),
+            allocation_static_steps=int(S[L.S_ALLOC_STATIC]),
         )

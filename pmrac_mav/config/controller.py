@@ -29,7 +29,7 @@ class PositionGains:
     )
     vel_max_xy_m_s: float = param(5.0, unit="m/s", lo=0.1, hi=50.0, doc="sat_vmax, horizontal")
     vel_max_z_m_s: float = param(3.0, unit="m/s", lo=0.1, hi=20.0, doc="sat_vmax, vertical")
-    tilt_max_deg: float = param(35.0, unit="deg", lo=5.0, hi=80.0, doc="tilt limit of b3_d")
+    tilt_max_deg: float = param(45.0, unit="deg", lo=5.0, hi=80.0, doc="tilt limit of b3_d (PX4 MPC_TILTMAX_AIR)")
     thrust_max_frac: float = param(0.9, lo=0.2, hi=1.0, doc="sat_fmax: |f_c| <= frac * n * T_max")
     thrust_min_frac: float = param(0.08, lo=0.0, hi=0.5, doc="minimum collective thrust in flight")
 

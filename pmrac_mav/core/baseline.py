@@ -12,7 +12,7 @@ from ..jit import kernel
 from .layout import (
     P_FMAX, P_FMIN, P_J, P_KATT, P_KIV, P_KIW, P_KP, P_KV, P_KW, P_MASS, P_TILT_MAX,
     P_VMAX_XY, P_VMAX_Z, P_WC_MAX, P_WFF_TAU, P_XIV_MAX, P_XIW_MAX,
-    S_FC, S_FC_BL, S_QD, S_WC, S_WC_DOT, S_XIV, S_XIW,
+    S_FC, S_FC_BL, S_QD, S_TILT_LIMITED, S_WC, S_WC_DOT, S_XIV, S_XIW,
 )
 from .mathk import bodyz_to_attitude, clamp, quat_mul
 
@@ -72,9 +72,11 @@ def limit_force(S, P, fx, fy, fz):
     rest = math.sqrt(rest)
     if rest < hmax:
         hmax = rest
+    S[S_TILT_LIMITED] = 0.0
     if h > hmax and h > 0.0:
         fx *= hmax / h
         fy *= hmax / h
+        S[S_TILT_LIMITED] = 1.0
     S[S_FC] = fx
     S[S_FC + 1] = fy
     S[S_FC + 2] = -up

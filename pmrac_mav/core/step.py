@@ -16,11 +16,11 @@ from .adaptive import attitude_predictor, position_predictor, combine_hierarchic
 from .allocation import allocate, sherman_morrison_setup, thrust_to_command
 from .baseline import attitude_loop, desired_attitude, limit_force, position_loop, rate_loop
 from .layout import (
-    ARCH_BASELINE, ARCH_HIERARCHICAL, ARCH_UNIFIED, P_ARCH, P_DT_MAX, P_DT_MIN, P_FMAX, P_PARAM,
+    ARCH_BASELINE, ARCH_HIERARCHICAL, ARCH_UNIFIED, P_ALLOC_LMIN, P_ARCH, P_CANCEL_DZ, P_CANCEL_W, P_DT_MAX, P_DT_MIN, P_FMAX, P_PARAM,
     P_TAU_M, P_THR_FAC, P_TMAX, PARAM_DIAGONAL,
-    S_ARMED, S_CMD, S_FC, S_FC_BL, S_FROZEN, S_LAM_ATT, S_LAM_HAT, S_LAM_POS, S_LANDED, S_NACC,
+    S_ALLOC_STATIC, S_ARMED, S_CMD, S_FC, S_FC_BL, S_FROZEN, S_LAM_ALLOC, S_LAM_ATT, S_LAM_HAT, S_LAM_POS, S_LANDED, S_NACC,
     S_NACC_T, S_N_PREV, S_REF, S_REJECTED, S_SATURATED, S_SAVG, S_SLAG, S_T_INNER, S_T_OUTER, S_TAU,
-    S_TC, S_TH_AP_ATT, S_TH_AP_POS, S_TH_D_ATT, S_TH_D_POS, S_U, S_V_PREV, S_W_PREV, S_XIV, S_XIW,
+    S_TC, S_TH_AP_ATT, S_TH_AP_POS, S_TH_D_ATT, S_TH_D_POS, S_THD_POS_F, S_U, S_V_PREV, S_W_PREV, S_XIV, S_XIW,
 )
 from .mathk import clamp, quat_body_z
 
@@ -44,6 +44,39 @@ def _dt(S, i_t, P, t):
 def _adapting(S, P):
     return (int(P[P_ARCH]) != ARCH_BASELINE and S[S_ARMED] > 0.5 and S[S_LANDED] < 0.5
             and S[S_FROZEN] < 0.5)
+
+
+@kernel
+def cancel_filter(S, P, dt, reset):
+    """Low-pass of ``θ̂_d,pos`` before it enters ``f_c`` (two first-order stages at ``P_CANCEL_W``).
+
+    The estimator itself stays fast (it must catch a wind step); the command
+    only gets its content below the cancellation bandwidth, so sensor noise
+    that the lightly damped estimator loop amplifies does not reach the
+    motors (L1-adaptive-control style separation of estimation and control).
+    Exact discretisation of each stage; ``P_CANCEL_W = 0`` passes θ̂_d through.
+    """
+    w = P[P_CANCEL_W]
+    if w <= 0.0 or reset:
+        for j in range(3):
+            S[S_THD_POS_F + j] = S[S_TH_D_POS + j]
+            S[S_THD_POS_F + 3 + j] = 0.0
+        return
+    a = math.exp(-w * dt)
+    b = math.exp(-dt / 2.0)   # 2 s average of the innovation power
+    for j in range(3):
+        x = S[S_TH_D_POS + j]
+        # slow part: first-order low-pass of θ̂_d
+        xf = a * S[S_THD_POS_F + j] + (1.0 - a) * x
+        y = x - xf
+        # gate: k σ of the recent innovation (plus a floor); what exceeds it passes at once
+        S[S_THD_POS_F + 3 + j] = b * S[S_THD_POS_F + 3 + j] + (1.0 - b) * y * y
+        dz = P[P_CANCEL_DZ] * math.sqrt(S[S_THD_POS_F + 3 + j]) + 0.05
+        if y > dz:
+            xf = x - dz
+        elif y < -dz:
+            xf = x + dz
+        S[S_THD_POS_F + j] = xf
 
 
 @kernel
@@ -85,10 +118,11 @@ def outer_step(S, P, t, pos, vel, q, ref):
     fy = S[S_FC_BL + 1]
     fz = S[S_FC_BL + 2]
     if arch != ARCH_BASELINE:
-        # f_c <- f_c,bl - (φ_x θ̂_Ap + θ̂_d)
-        fx -= vel[0] * S[S_TH_AP_POS] + S[S_TH_D_POS]
-        fy -= vel[1] * S[S_TH_AP_POS + 1] + S[S_TH_D_POS + 1]
-        fz -= vel[2] * S[S_TH_AP_POS + 2] + S[S_TH_D_POS + 2]
+        # f_c <- f_c,bl - (φ_x θ̂_Ap + θ̂_d), θ̂_d through the cancellation filter
+        cancel_filter(S, P, dt, first)
+        fx -= vel[0] * S[S_TH_AP_POS] + S[S_THD_POS_F]
+        fy -= vel[1] * S[S_TH_AP_POS + 1] + S[S_THD_POS_F + 1]
+        fz -= vel[2] * S[S_TH_AP_POS + 2] + S[S_THD_POS_F + 2]
     limit_force(S, P, fx, fy, fz)
     desired_attitude(S, ref[9])
     S[S_V_PREV] = vel[0]
@@ -163,20 +197,38 @@ def inner_step(S, P, t, q, omega, mix):
     # collective thrust: projection of f_c on the current body axis, T_c = -f_cᵀ R e3
     Tc = clamp(-(S[S_FC] * bzx + S[S_FC + 1] * bzy + S[S_FC + 2] * bzz), 0.0, P[P_FMAX])
     S[S_TC] = Tc
-    lam_att = S[S_LAM_ATT:S_LAM_ATT + 4]
-    lam_pos = S[S_LAM_POS:S_LAM_POS + 4]
+    # the allocator acts on λ̂ floored at P_ALLOC_LMIN: a rotor estimated lost
+    # is still commanded, so it shows (and λ̂ learns) when it works again
+    lo = P[P_ALLOC_LMIN]
+    for i in range(4):
+        S[S_LAM_ALLOC + i] = max(S[S_LAM_ATT + i], lo)
+        S[S_LAM_ALLOC + 4 + i] = max(S[S_LAM_POS + i], lo)
+    lam_att = S[S_LAM_ALLOC:S_LAM_ALLOC + 4]
+    lam_pos = S[S_LAM_ALLOC + 4:S_LAM_ALLOC + 8]
     mode = 0
     if arch == ARCH_UNIFIED:
         mode = 1
         for i in range(4):
-            S[S_LAM_HAT + i] = lam_att[i]
+            S[S_LAM_HAT + i] = S[S_LAM_ATT + i]
     elif arch == ARCH_HIERARCHICAL:
         mode = 2
         sherman_morrison_setup(S, P, lam_att, lam_pos)
         for i in range(4):
-            S[S_LAM_HAT + i] = 0.75 * lam_att[i] + 0.25 * lam_pos[i]
+            S[S_LAM_HAT + i] = 0.75 * S[S_LAM_ATT + i] + 0.25 * S[S_LAM_POS + i]
     u = S[S_U:S_U + 4]
     sat = allocate(S, P, mode, lam_att, Tc, t0, t1, t2, mix, u)
+    if mode != 0 and sat:
+        # Λ̂⁻¹ amplifies the demand on a weak rotor; when that demand is
+        # infeasible, PX4's sequential desaturation gives roll/pitch priority and
+        # can lower every rotor to nothing (a stopped rotor at 1/0.3 of its share).
+        # If the estimated delivered collective thrust falls below half of
+        # T_c, allocate with the static mixer instead, as the baseline does.
+        t_hat = 0.0
+        for i in range(4):
+            t_hat += lam_pos[i] * u[i]
+        if t_hat < 0.5 * Tc:
+            sat = allocate(S, P, 0, lam_att, Tc, t0, t1, t2, mix, u)
+            S[S_ALLOC_STATIC] += 1.0
     S[S_SATURATED] = sat
     for i in range(4):
         S[S_CMD + i] = thrust_to_command(u[i], P[P_TMAX], P[P_THR_FAC])

@@ -6,6 +6,7 @@ import numpy as np
 
 SETTLE_BAND_M = 0.1
 LAMBDA_SETTLE_WINDOW_S = 5.0
+MEAN_WINDOW_S = 10.0
 ROTORS = ("1", "2", "3", "4")
 
 
@@ -31,7 +32,9 @@ def flight_metrics(log, first_event_s: float | None, last_event_s: float | None,
         return {"pos_err_peak_m": None, "pos_err_rms_m": None, "pos_err_peak_ned_m": None,
                 "post_event_peak_m": None, "settle_s": None, "lambda_true_final": None,
                 "lambda_hat_final": None, "theta_d_pos_hat_final_n": None,
-                "lambda_err_max_after_5s": None}
+                "lambda_err_max_after_5s": None, "lambda_hat_mean10": None,
+                "theta_d_pos_mean10_n": None, "collective_hat_mean10": None,
+                "pattern_hat_mean10": None, "lambda_true_mean10": None}
     out["pos_err_peak_m"] = float(norm.max())
     out["pos_err_rms_m"] = float(np.sqrt(np.mean(norm ** 2)))
     out["pos_err_peak_ned_m"] = np.abs(err).max(axis=0).tolist()
@@ -45,6 +48,20 @@ def flight_metrics(log, first_event_s: float | None, last_event_s: float | None,
     out["lambda_hat_final"] = (log.cols("lambda_hat", ("1", "2", "3", "4"))[-1].tolist()
                                if adaptive else None)
     out["theta_d_pos_hat_final_n"] = log.cols("theta_d_pos")[-1].tolist() if adaptive else None
+    # 10 s means: a single final sample of a noisy estimate says little
+    m10 = t >= t[-1] - MEAN_WINDOW_S
+    lam_true = log.cols("lambda_true", ROTORS)
+    out["lambda_true_mean10"] = lam_true[m10].mean(axis=0).tolist()
+    if adaptive:
+        lam_hat = log.cols("lambda_hat", ROTORS)[m10].mean(axis=0)
+        coll = float(lam_hat.mean())
+        out["lambda_hat_mean10"] = lam_hat.tolist()
+        out["collective_hat_mean10"] = coll
+        out["pattern_hat_mean10"] = (lam_hat / coll).tolist() if coll > 0 else None
+        out["theta_d_pos_mean10_n"] = log.cols("theta_d_pos")[m10].mean(axis=0).tolist()
+    else:
+        out["lambda_hat_mean10"] = out["collective_hat_mean10"] = None
+        out["pattern_hat_mean10"] = out["theta_d_pos_mean10_n"] = None
     out["lambda_err_max_after_5s"] = None
     if adaptive and last_event_s is not None:
         m = t >= last_event_s + LAMBDA_SETTLE_WINDOW_S
@@ -52,6 +69,24 @@ def flight_metrics(log, first_event_s: float | None, last_event_s: float | None,
             err_l = np.abs(log.cols("lambda_hat", ROTORS) - log.cols("lambda_true", ROTORS))[m]
             out["lambda_err_max_after_5s"] = err_l.max(axis=0).tolist()
     return out
+
+
+def event_deviation(log, ref_log, t_from: float | None) -> float | None:
+    """Peak of ``|e(t) - e_ref(t)|`` after ``t_from``: the position error the events caused.
+
+    ``ref_log`` is the same flight (same seed, controller, reference) without
+    the events; the difference of the two error histories removes what the
+    manoeuvre itself costs.  Compared on the common time stamps; a flight
+    that crashed ends the comparison at its last row.  None without events.
+    """
+    if t_from is None or len(log.t) == 0 or len(ref_log.t) == 0:
+        return None
+    n = min(len(log.t), len(ref_log.t))
+    if not np.allclose(log.t[:n], ref_log.t[:n]):
+        raise ValueError("event_deviation: the two logs have different time stamps")
+    d = np.linalg.norm(_position_error(log)[:n] - _position_error(ref_log)[:n], axis=1)
+    m = log.t[:n] >= t_from
+    return float(d[m].max()) if np.any(m) else None
 
 
 def settle_time(t: np.ndarray, err: np.ndarray, t_ref: float, band: float) -> float | None:

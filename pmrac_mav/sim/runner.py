@@ -73,12 +73,15 @@ def closed_loop(k, k_end, n_ticks, n_inner, outer_every, dt_phys,
                 wind_state, wind_prm, wind_noise, wind_idx, wind_ned, hist_t, hist_x, hist_head,
                 s_period, s_delay, s_k_last, s_enabled, s_noise, s_idx, s_bias, meas, meas_acc, scratch,
                 S, P, mix, q, w, pos, vel, ref, traj_kind, traj_prm,
-                max_tilt, max_pos_err, max_touch, log, log_i, counters, out):
+                max_tilt, max_pos_err, max_touch, log, log_i, counters, u_acc, out):
     """Ticks ``k .. k_end-1`` of the closed loop (steps 2–5 of the module docstring).
 
     Returns ``LOOP_DONE``, ``LOOP_REFILL`` (a noise block ran low: the caller
     draws a new one and calls again from ``out[0]``), or ``LOOP_CRASH`` (crash
-    code in ``out[1]``).  ``counters`` = [saturated airborne ticks, airborne ticks].
+    code in ``out[1]``).  ``counters`` (airborne only) = [inner ticks with a rotor on a
+    limit, inner ticks, ticks with a rotor at 0 N, ticks with a rotor at T_max, outer
+    ticks whose force was tilt/thrust-limited, outer ticks]; ``u_acc`` = per-rotor sum
+    and sum of squares of the sent thrust over the airborne inner ticks (8 values).
     """
     dt_inner = n_inner * dt_phys
     while k < k_end:
@@ -101,6 +104,10 @@ def closed_loop(k, k_end, n_ticks, n_inner, outer_every, dt_phys,
         if k % outer_every == 0:
             reference_at(traj_kind, traj_prm, t, ref)
             outer_step(S, P, t, pos, vel, q, ref)
+            if work[W_RESTING] < 0.5:
+                counters[5] += 1
+                if S[L.S_TILT_LIMITED] > 0.5:
+                    counters[4] += 1
             code = crash_check(x, prm, ref, max_tilt, max_pos_err, max_touch, work[W_IMPACT_MAX])
             work[W_IMPACT_MAX] = 0.0
             log_row(log[log_i[0]], t, x, lam, S, ref, wind_ned)
@@ -114,6 +121,18 @@ def closed_loop(k, k_end, n_ticks, n_inner, outer_every, dt_phys,
             counters[1] += 1
             if S[L.S_SATURATED] > 0.5:
                 counters[0] += 1
+            lo = 0
+            hi = 0
+            for j in range(4):
+                uj = S[L.S_U + j]
+                u_acc[j] += uj
+                u_acc[4 + j] += uj * uj
+                if uj <= 0.0:
+                    lo = 1
+                elif uj >= P[L.P_TMAX]:
+                    hi = 1
+            counters[2] += lo
+            counters[3] += hi
         if k < n_ticks:
             advance(x, S[L.S_U:L.S_U + 4], lam, lam_target, lam_rate, wind_state, wind_prm, wind_noise,
                     wind_idx[0], wind_ned, force_ext, torque_ext, prm, work, k * n_inner, dt_phys, n_inner,
@@ -168,7 +187,8 @@ def simulate(scenario: ScenarioConfig, architecture: str = "baseline",
     bufs = dict(mix=np.zeros((4, 4)), q=np.zeros(4), w=np.zeros(3), pos=np.zeros(3), vel=np.zeros(3),
                 ref=np.zeros(REF_SIZE), meas=np.zeros(13), meas_acc=np.zeros(3), scratch=np.zeros(13))
     log_i = np.zeros(1, dtype=np.int64)
-    counters = np.zeros(2, dtype=np.int64)
+    counters = np.zeros(6, dtype=np.int64)
+    u_acc = np.zeros(8)
     out = np.zeros(2, dtype=np.int64)
     event_ticks = [_event_tick(e.t_s, dt_inner) for e in timeline.events]
     t0 = time.perf_counter()
@@ -193,7 +213,7 @@ def simulate(scenario: ScenarioConfig, architecture: str = "baseline",
                 sens.bias12, bufs["meas"], bufs["meas_acc"], bufs["scratch"],
                 ctrl.S, ctrl.P, bufs["mix"], bufs["q"], bufs["w"], bufs["pos"], bufs["vel"], bufs["ref"],
                 traj_kind, traj_prm, math.radians(crash.max_tilt_deg), crash.max_pos_err_m,
-                crash.max_touchdown_speed_m_s, log.data, log_i, counters, out)
+                crash.max_touchdown_speed_m_s, log.data, log_i, counters, u_acc, out)
             k = int(out[0])
             plant.step_count = min(k, n_ticks) * n_inner
             if status != LOOP_REFILL:
@@ -210,7 +230,17 @@ def simulate(scenario: ScenarioConfig, architecture: str = "baseline",
     log.truncate(int(log_i[0]))
     metrics = flight_metrics(log, timeline.first_event_s, timeline.last_event_s,
                              adaptive=ctrl.adaptive)
-    metrics["motor_saturation_frac"] = float(counters[0] / counters[1]) if counters[1] else 0.0
+    n_air = int(counters[1])
+    metrics["motor_saturation_frac"] = float(counters[0] / n_air) if n_air else 0.0
+    metrics["sat_low_frac"] = float(counters[2] / n_air) if n_air else 0.0
+    metrics["sat_high_frac"] = float(counters[3] / n_air) if n_air else 0.0
+    metrics["tilt_limited_frac"] = float(counters[4] / counters[5]) if counters[5] else 0.0
+    if n_air > 1:
+        mean_u = u_acc[:4] / n_air
+        var_u = np.maximum(u_acc[4:] / n_air - mean_u ** 2, 0.0) * n_air / (n_air - 1)
+        metrics["thrust_cmd_std_n"] = float(np.mean(np.sqrt(var_u)))
+    else:
+        metrics["thrust_cmd_std_n"] = None
     est = ctrl.estimates()
     metrics["allocation_fallbacks"] = est.allocation_fallbacks
     metrics["rejected_inputs"] = est.rejected_inputs
@@ -228,6 +258,7 @@ def result_json(res: SimResult) -> dict:
         "wall_s": res.wall_s,
         "crashed": bool(res.crashed),
         "crash_reason": res.crash_reason,
+        "crash_t_s": (float(res.log.t[-1]) if len(res.log) else 0.0) if res.crashed else None,
     }
     out.update(res.metrics)
     out["realtime_factor"] = out["duration_s"] / res.wall_s if res.wall_s > 0 else None
