@@ -30,20 +30,35 @@ FLIP = np.array([1.0, -1.0, -1.0])  # (x, y, z-up) world / FLU body  <->  NED-li
 
 
 def vehicle_from_rotorpy(quad_params: dict) -> VehicleConfig:
-    """The controller's vehicle model from RotorPy's parameter dictionary."""
+    """The controller's vehicle model from RotorPy's parameter dictionary.
+
+    RotorPy's rotor drag ``H = -ω K_d v_local`` (``K_d = diag(k_d, k_d, k_z)``)
+    is linearised at hover speed ``ω_h`` into the nominal drag of the model:
+    ``D_fv = 4 ω_h (k_d, k_d, k_z)`` and, from the hub velocities of a
+    rotating body, ``D_tw = ω_h Σ (k_z y², k_z x², k_d (x² + y²))``.  The
+    adaptive laws make the plant behave like this nominal model; a model
+    without the drag the plant has would make them cancel the plant's own
+    damping.
+    """
     k_eta = quad_params["k_eta"]
     t_max = k_eta * quad_params["rotor_speed_max"] ** 2
+    w_h = (quad_params["mass"] * 9.81 / (4 * k_eta)) ** 0.5
+    k_d = quad_params.get("k_d", 0.0)
+    k_z = quad_params.get("k_z", 0.0)
     rotors = []
+    d_tw = np.zeros(3)
     for name, spin in zip(sorted(quad_params["rotor_pos"]), quad_params["rotor_directions"]):
         x, y, _ = quad_params["rotor_pos"][name]
         # RotorPy: +1 CW, -1 CCW (seen from above); pmrac-mav: +1 CCW
         rotors.append(RotorConfig(x_m=float(x), y_m=float(-y), spin=int(-spin)))
+        d_tw += w_h * np.array([k_z * y * y, k_z * x * x, k_d * (x * x + y * y)])
     return VehicleConfig(
         name="rotorpy", mass_kg=quad_params["mass"],
         inertia_kg_m2=(quad_params["Ixx"], quad_params["Iyy"], quad_params["Izz"]),
         rotors=tuple(rotors), kappa_m=quad_params["k_m"] / k_eta, thrust_max_n=t_max,
         thrust_curve_factor=0.0, motor_tau_s=quad_params["tau_m"],
-        drag_lin_n_s_m=(0.0, 0.0, 0.0), drag_rot_n_m_s_rad=(0.0, 0.0, 0.0),
+        drag_lin_n_s_m=tuple(float(v) for v in 4.0 * w_h * np.array([k_d, k_d, k_z])),
+        drag_rot_n_m_s_rad=tuple(float(v) for v in d_tw),
         source="converted from a RotorPy parameter dictionary",
     )
 

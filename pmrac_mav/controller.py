@@ -33,8 +33,35 @@ from .model import effectiveness as eff
 ALLOC_LAMBDA_FLOOR = 0.5
 #: Bandwidth (rad/s) of the low-pass through which θ̂_d,pos enters f_c.
 CANCEL_BANDWIDTH_RAD_S = 0.0
-#: Band (N) around the filtered θ̂_d,pos inside which its changes are filtered.
-CANCEL_NOISE_BAND_N = 0.3
+
+
+#: The adaptation gains of the configuration are those of the reference
+#: vehicle (the PX4 SIH quad: 1 kg, J = diag(0.025, 0.025, 0.030) kg m²,
+#: 0.2 m arm offsets, κ = 0.02 m).  Each law's gain is rescaled by the
+#: vehicle's input gain so that the estimator bandwidths, which go as
+#: Γ·|B|², are the same on every vehicle; without it a 0.5 kg quad with
+#: J = 0.003 kg m² adapts 3–4× faster and rings at the control rate.
+REF_MASS_KG = 1.0
+REF_INERTIA_KG_M2 = (0.025, 0.025, 0.030)
+
+
+def _att_lambda_metric(W_M: np.ndarray, J: np.ndarray, hover_thrust_n: float) -> float:
+    """``Σ_i |J⁻¹ W_M[:, i]|² s_h²``: the hover excitation of the attitude λ̂ law (its loop gain per Γ)."""
+    G = np.linalg.solve(J, W_M) * hover_thrust_n
+    return float((G ** 2).sum())
+
+
+def _ref_att_lambda_metric() -> float:
+    r, k = 0.2, 0.02
+    W = np.array([[r, -r, -r, r], [r, -r, r, -r], [k, k, -k, -k]])
+    return _att_lambda_metric(W, np.diag(REF_INERTIA_KG_M2), REF_MASS_KG * 9.80665 / 4.0)
+
+
+#: Weight of the horizontal predictor error in the thrust-channel λ̂ law
+#: (0: the collective learns from the vertical channel only).
+LAMBDA_HORIZONTAL_WEIGHT = 0.0
+#: Leakage (1/s) of the vertical disturbance estimate θ̂_d,pos,D towards 0.
+VERTICAL_DISTURBANCE_LEAK_1_S = 0.5
 
 
 class ControllerError(ValueError):
@@ -111,14 +138,17 @@ def build_parameters(vehicle: VehicleConfig, config: ControllerConfig, architect
     put(L.P_KPRED_ATT, a.k_pred)
     put(L.P_KPRED_POS, p.k_pred)
     put(L.P_G_AP_ATT, a.gamma_theta_ap)
-    put(L.P_G_D_ATT, a.gamma_theta_d)
-    put(L.P_G_L_ATT, a.gamma_lambda)
+    # θ̂_d,att: bandwidth √Γ / J_ii  ->  Γ scaled by (J_ii / J_ref,ii)²
+    put(L.P_G_D_ATT, np.asarray(a.gamma_theta_d, dtype=float)
+        * (np.diag(J) / np.asarray(REF_INERTIA_KG_M2)) ** 2)
+    att_scale = _ref_att_lambda_metric() / _att_lambda_metric(W_M, J, vehicle.mass_kg * 9.80665 / 4.0)
+    put(L.P_G_L_ATT, a.gamma_lambda * att_scale)
     put(L.P_G_AP_POS, p.gamma_theta_ap)
     # Γ_d,pos acts per unit mass²: θ̂_d/m (the disturbance acceleration) then
     # adapts at the same rate on every vehicle (√Γ/m would otherwise set the
     # estimator's natural frequency, doubling it on a 0.5 kg quad and making
     # it ring at the outer-loop rate).  The default vehicle has m = 1 kg.
-    put(L.P_G_D_POS, np.asarray(p.gamma_theta_d, dtype=float) * vehicle.mass_kg ** 2)
+    put(L.P_G_D_POS, np.asarray(p.gamma_theta_d, dtype=float) * (vehicle.mass_kg / REF_MASS_KG) ** 2)
     put(L.P_G_L_POS, p.gamma_lambda)
     put(L.P_AP_MAX_ATT, a.theta_ap_max)
     put(L.P_D_MAX_ATT, a.theta_d_max)
@@ -136,7 +166,8 @@ def build_parameters(vehicle: VehicleConfig, config: ControllerConfig, architect
     put(L.P_DT_MAX, config.dt_max_s)
     put(L.P_ALLOC_LMIN, getattr(ad, "allocation_lambda_floor", ALLOC_LAMBDA_FLOOR))
     put(L.P_CANCEL_W, getattr(ad, "cancel_bandwidth_rad_s", CANCEL_BANDWIDTH_RAD_S))
-    put(L.P_CANCEL_DZ, getattr(ad, "cancel_noise_band_n", CANCEL_NOISE_BAND_N))
+    put(L.P_LAM_HORIZ, getattr(ad, "lambda_horizontal_weight", LAMBDA_HORIZONTAL_WEIGHT))
+    put(L.P_D_LEAK_D, getattr(ad, "vertical_disturbance_leak_1_s", VERTICAL_DISTURBANCE_LEAK_1_S))
     put(L.P_ARCH, ARCHITECTURES.index(architecture))
     put(L.P_PARAM, PARAMETRISATIONS.index(ad.parametrisation))
     return P

@@ -68,3 +68,56 @@ def test_new_metrics_are_reported():
         assert k in j
     assert not j["crashed"]            # 9 N of wind fits in the 45° default tilt limit
     assert 0.0 <= j["tilt_limited_frac"] < 1.0
+
+
+def test_vertical_gusts_leave_no_lasting_bias():
+    """Collective back within 0.05 of 1 within 10 s of the last gust; pattern within 0.05 of 1."""
+    r, j = _fly("vertical_gusts_5ms", "hierarchical")
+    t = r.log.t
+    lam = r.log.cols("lambda_hat", ("1", "2", "3", "4"))
+    t_last = max(e.t_s + e.duration_s for e in r.scenario.events)
+    m = t >= t_last + 10.0
+    assert np.abs(lam[m].mean(axis=1) - 1.0).max() < 0.05
+    assert np.abs(np.array(j["pattern_hat_mean10"]) - 1.0).max() < 0.05
+
+
+def test_disturbance_bound_does_not_leak_into_lambda():
+    """12 N of wind against an 8 N bound on θ̂_d: the collective stays at 1 (it read 0.79 before)."""
+    _, base = _fly("strong_wind_12ms", "baseline")
+    _, j = _fly("strong_wind_12ms", "hierarchical")
+    assert abs(j["collective_hat_mean10"] - 1.0) < 0.05
+    assert j["pos_err_peak_m"] < base["pos_err_peak_m"]
+
+
+def test_cancellation_filter_reduces_thrust_chatter(monkeypatch):
+    """The optional low-pass on θ̂_d,pos in f_c (off by default: it costs wind-step rejection)."""
+    import pmrac_mav.controller as C
+
+    sc = load_scenario(EDGE.parent / "hover.toml")
+    off = result_json(simulate(sc, "hierarchical"))["thrust_cmd_std_n"]
+    monkeypatch.setattr(C, "CANCEL_BANDWIDTH_RAD_S", 10.0)
+    on = result_json(simulate(sc, "hierarchical"))["thrust_cmd_std_n"]
+    assert on < 0.5 * off
+
+
+def test_rotorpy_plant_one_short_trial():
+    """A foreign plant (RotorPy's Hummingbird, rotor drag, 5 ms motors) at its own 100 Hz step,
+    one rotor at 50 % from 1 s: the hierarchical controller flies and beats the baseline.
+    The seeded multi-trial table is ``python examples/rotorpy_trials.py``."""
+    pytest.importorskip("rotorpy", reason="RotorPy not installed (pip install -e '.[bench]')")
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
+    try:
+        import rotorpy_trials as T
+    finally:
+        sys.path.pop(0)
+    qp = T.plants()["hummingbird_0.5kg"]
+    rng = np.random.default_rng(3)
+    ref = T.Reference(rng, 1.0)
+    wind = np.array([1.0, 0.5, 0.0])
+    base = T.trial(qp, "baseline", 100.0, 0.5, 2, ref, wind, duration_s=3.0)
+    hier = T.trial(qp, "hierarchical", 100.0, 0.5, 2, ref, wind, duration_s=3.0)
+    assert not base[0] and not hier[0]
+    assert hier[1] < base[1]
+    assert abs(hier[2][2] - 0.5) < 0.1          # the weak rotor is recognised

@@ -22,8 +22,8 @@ import math
 from ..jit import kernel
 from .layout import (
     P_AP_MAX_ATT, P_AP_MAX_POS, P_BL, P_BLINV, P_D_MAX_ATT, P_D_MAX_POS, P_DFV, P_DM, P_DTW,
-    P_DZ_ATT, P_DZ_POS, P_EMOD, P_F2D, P_G_AP_ATT, P_G_AP_POS, P_G_D_ATT, P_G_D_POS,
-    P_G_L_ATT, P_G_L_POS, P_J, P_JINV, P_KPRED_ATT, P_KPRED_POS, P_LMAX, P_LMIN, P_MASS,
+    P_D_LEAK_D, P_DZ_ATT, P_DZ_POS, P_EMOD, P_F2D, P_G_AP_ATT, P_G_AP_POS, P_G_D_ATT, P_G_D_POS,
+    P_G_L_ATT, P_G_L_POS, P_J, P_JINV, P_LAM_HORIZ, P_KPRED_ATT, P_KPRED_POS, P_LMAX, P_LMIN, P_MASS,
     P_MM_HI, P_MM_LO, P_PROJ_EPS, P_SIGMA, P_UMR, P_VM, P_WM,
     PARAM_FULL, PARAM_SYMMETRIC,
     S_E_ATT, S_E_POS, S_LAM_ATT, S_LAM_POS, S_LMM_FULL, S_LMM_SYM, S_LTT, S_N_PREV,
@@ -420,9 +420,19 @@ def position_predictor(S, P, unified, vx, vy, vz, dt, adapt):
     b2 = S[S_E_POS + 2] / m
     update_theta(S, S_TH_AP_POS, px * b0, py * b1, pz * b2, P, P_G_AP_POS, P[P_AP_MAX_POS], en, dt)
     update_theta(S, S_TH_D_POS, b0, b1, b2, P, P_G_D_POS, P[P_D_MAX_POS], en, dt)
+    # In hover a vertical force and a collective effectiveness change are the
+    # same thing (the null direction of the thrust channel).  θ̂_d,D leaks to
+    # 0, so a transient (a vertical gust) ends up as neither, and a
+    # persistent offset settles in the collective λ̂ (mass-ambiguous).
+    S[S_TH_D_POS + 2] *= math.exp(-P[P_D_LEAK_D] * dt)
     gl = P[P_G_L_POS]
     if gl <= 0.0:
         return
+    # The thrust effectiveness learns from the vertical error: a horizontal
+    # residual (wind beyond the θ̂_d bound, or its transient) would otherwise
+    # leak into λ̂ through the tilt of the thrust axis.
+    b0 *= P[P_LAM_HORIZ]
+    b1 *= P[P_LAM_HORIZ]
     # Nᵀ e / m  (per rotor)
     g = (
         S[S_N_PREV] * b0 + S[S_N_PREV + 4] * b1 + S[S_N_PREV + 8] * b2,

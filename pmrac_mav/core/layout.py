@@ -82,7 +82,8 @@ P_ARCH = _p("arch", 1)                 # 0 baseline, 1 unified, 2 hierarchical
 P_PARAM = _p("param", 1)               # 0 diagonal, 1 full, 2 symmetric
 P_ALLOC_LMIN = _p("alloc_lam_min", 1)  # floor of λ̂ seen by the allocator (estimation keeps lam_min)
 P_CANCEL_W = _p("cancel_w", 1)         # rad/s, bandwidth of the disturbance cancellation in f_c (0 = unfiltered)
-P_CANCEL_DZ = _p("cancel_dz", 1)       # N, innovation of θ̂_d that passes the cancellation filter unfiltered
+P_LAM_HORIZ = _p("lam_horiz", 1)       # weight of the horizontal predictor error in the thrust-channel λ̂ law
+P_D_LEAK_D = _p("d_leak_d", 1)         # 1/s, leakage of θ̂_d,pos,D towards 0
 P_SIZE = _p.size
 
 ARCH_BASELINE, ARCH_UNIFIED, ARCH_HIERARCHICAL = 0, 1, 2
@@ -135,7 +136,7 @@ S_SATURATED = _s("saturated", 1)       # 1 if the last allocation clipped
 S_PRED_INIT = _s("pred_init", 1)       # 1 once predictors are initialised
 S_REF = _s("ref", 10)                  # last reference: p, v, a, yaw
 S_TILT_LIMITED = _s("tilt_limited", 1)  # 1 if the last outer step clipped f_c by the tilt/thrust limit
-S_THD_POS_F = _s("th_d_pos_f", 6)     # N, two-stage low-pass of θ̂_d,pos used in f_c (stage 1, stage 2)
+S_THD_POS_F = _s("th_d_pos_f", 3)     # N, low-pass of θ̂_d,pos used in f_c
 S_LAM_ALLOC = _s("lam_alloc", 8)       # λ̂_att, λ̂_pos floored for the allocator (scratch)
 S_ALLOC_STATIC = _s("alloc_static", 1) # count of inner steps allocated with the static mixer (infeasible Λ̂⁻¹ demand)
 S_SIZE = _s.size

@@ -16,7 +16,7 @@ from .adaptive import attitude_predictor, position_predictor, combine_hierarchic
 from .allocation import allocate, sherman_morrison_setup, thrust_to_command
 from .baseline import attitude_loop, desired_attitude, limit_force, position_loop, rate_loop
 from .layout import (
-    ARCH_BASELINE, ARCH_HIERARCHICAL, ARCH_UNIFIED, P_ALLOC_LMIN, P_ARCH, P_CANCEL_DZ, P_CANCEL_W, P_DT_MAX, P_DT_MIN, P_FMAX, P_PARAM,
+    ARCH_BASELINE, ARCH_HIERARCHICAL, ARCH_UNIFIED, P_ALLOC_LMIN, P_ARCH, P_CANCEL_W, P_DT_MAX, P_DT_MIN, P_FMAX, P_PARAM,
     P_TAU_M, P_THR_FAC, P_TMAX, PARAM_DIAGONAL,
     S_ALLOC_STATIC, S_ARMED, S_CMD, S_FC, S_FC_BL, S_FROZEN, S_LAM_ALLOC, S_LAM_ATT, S_LAM_HAT, S_LAM_POS, S_LANDED, S_NACC,
     S_NACC_T, S_N_PREV, S_REF, S_REJECTED, S_SATURATED, S_SAVG, S_SLAG, S_T_INNER, S_T_OUTER, S_TAU,
@@ -48,35 +48,21 @@ def _adapting(S, P):
 
 @kernel
 def cancel_filter(S, P, dt, reset):
-    """Low-pass of ``θ̂_d,pos`` before it enters ``f_c`` (two first-order stages at ``P_CANCEL_W``).
+    """Low-pass of ``θ̂_d,pos`` before it enters ``f_c`` (first order, ``P_CANCEL_W`` rad/s).
 
-    The estimator itself stays fast (it must catch a wind step); the command
-    only gets its content below the cancellation bandwidth, so sensor noise
-    that the lightly damped estimator loop amplifies does not reach the
-    motors (L1-adaptive-control style separation of estimation and control).
-    Exact discretisation of each stage; ``P_CANCEL_W = 0`` passes θ̂_d through.
+    The estimator itself stays fast; the command only gets its content below
+    the cancellation bandwidth (L1-adaptive-control style separation of
+    estimation and control).  Exact discretisation; ``P_CANCEL_W = 0``
+    passes θ̂_d through unchanged.
     """
     w = P[P_CANCEL_W]
     if w <= 0.0 or reset:
         for j in range(3):
             S[S_THD_POS_F + j] = S[S_TH_D_POS + j]
-            S[S_THD_POS_F + 3 + j] = 0.0
         return
     a = math.exp(-w * dt)
-    b = math.exp(-dt / 2.0)   # 2 s average of the innovation power
     for j in range(3):
-        x = S[S_TH_D_POS + j]
-        # slow part: first-order low-pass of θ̂_d
-        xf = a * S[S_THD_POS_F + j] + (1.0 - a) * x
-        y = x - xf
-        # gate: k σ of the recent innovation (plus a floor); what exceeds it passes at once
-        S[S_THD_POS_F + 3 + j] = b * S[S_THD_POS_F + 3 + j] + (1.0 - b) * y * y
-        dz = P[P_CANCEL_DZ] * math.sqrt(S[S_THD_POS_F + 3 + j]) + 0.05
-        if y > dz:
-            xf = x - dz
-        elif y < -dz:
-            xf = x + dz
-        S[S_THD_POS_F + j] = xf
+        S[S_THD_POS_F + j] = a * S[S_THD_POS_F + j] + (1.0 - a) * S[S_TH_D_POS + j]
 
 
 @kernel
