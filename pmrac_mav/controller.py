@@ -15,6 +15,7 @@ or both at once with :meth:`step`.  The math lives in :mod:`pmrac_mav.core`.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -75,8 +76,30 @@ def _state_limit(limit, gain) -> np.ndarray:
     return np.where(k > 0.0, lim / np.where(k > 0.0, k, 1.0), 0.0)
 
 
+def _design_constants() -> tuple:
+    return (ALLOC_LAMBDA_FLOOR, CANCEL_BANDWIDTH_RAD_S, LAMBDA_HORIZONTAL_WEIGHT, VERTICAL_DISTURBANCE_LEAK_1_S)
+
+
+@functools.lru_cache(maxsize=32)
+def _build_parameters_cached(vehicle, config, architecture, constants) -> np.ndarray:
+    P = _build_parameters(vehicle, config, architecture)
+    P.flags.writeable = False
+    return P
+
+
 def build_parameters(vehicle: VehicleConfig, config: ControllerConfig, architecture: str) -> np.ndarray:
-    """Pack the parameter vector ``P`` (see :mod:`pmrac_mav.core.layout`)."""
+    """Pack the parameter vector ``P`` (see :mod:`pmrac_mav.core.layout`); a fresh array.
+
+    Memoised on (vehicle, config, architecture, the design constants above):
+    a campaign builds the same controller thousands of times.
+    """
+    try:
+        return _build_parameters_cached(vehicle, config, architecture, _design_constants()).copy()
+    except TypeError:  # an unhashable (hand-built) configuration
+        return _build_parameters(vehicle, config, architecture)
+
+
+def _build_parameters(vehicle: VehicleConfig, config: ControllerConfig, architecture: str) -> np.ndarray:
     if architecture not in ARCHITECTURES:
         raise ControllerError(f"architecture must be one of {', '.join(ARCHITECTURES)}, got {architecture!r}")
     if vehicle.n_rotors != 4:
