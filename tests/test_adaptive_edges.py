@@ -93,10 +93,18 @@ def test_cancellation_filter_reduces_thrust_chatter(monkeypatch):
     """The optional low-pass on θ̂_d,pos in f_c (off by default: it costs wind-step rejection)."""
     import pmrac_mav.controller as C
 
+    from dataclasses import replace
+
+    from pmrac_mav.config.controller import ControllerConfig
+
     sc = load_scenario(EDGE.parent / "hover.toml")
     off = result_json(simulate(sc, "hierarchical"))["thrust_cmd_std_n"]
-    monkeypatch.setattr(C, "CANCEL_BANDWIDTH_RAD_S", 10.0)
-    on = result_json(simulate(sc, "hierarchical"))["thrust_cmd_std_n"]
+    cfg = ControllerConfig()
+    if hasattr(cfg.adaptive, "cancel_bandwidth_rad_s"):   # once the configuration carries it
+        cfg = replace(cfg, adaptive=replace(cfg.adaptive, cancel_bandwidth_rad_s=10.0))
+    else:
+        monkeypatch.setattr(C, "CANCEL_BANDWIDTH_RAD_S", 10.0)
+    on = result_json(simulate(sc, "hierarchical", cfg))["thrust_cmd_std_n"]
     assert on < 0.5 * off
 
 
