@@ -10,9 +10,12 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
+import time
 from pathlib import Path
 
+from . import __version__
 from .config.controller import ARCHITECTURES, PARAMETRISATIONS
 from .config.schema import ConfigError
 
@@ -30,13 +33,15 @@ class CliError(Exception):
 
 # ----------------------------------------------------------------- helpers
 def _load(scenario_path: str, controller_path: str | None, parametrisation: str | None,
-          seed: int | None = None):
+          seed: int | None = None, duration_s: float | None = None):
     from dataclasses import replace
 
     from .config.controller import load_controller_config
     from .config.scenario import load_scenario
 
     sc = load_scenario(scenario_path)
+    if duration_s is not None and not (math.isfinite(duration_s) and duration_s > 0):
+        raise CliError(f"duration must be > 0 s, got {duration_s!r}")
     if seed is not None:
         if seed < 0:
             raise CliError(f"--seed must be >= 0, got {seed}")
@@ -78,8 +83,52 @@ def _summary(j: dict) -> str:
     return "\n".join(f"{k:<{w}}  {v}" for k, v in rows)
 
 
-def _event_times(sc) -> list[float]:
-    return sorted({e.t_s for e in sc.events})
+def _event_marks(sc) -> list[tuple[float, str]]:
+    from .sim.plot import event_marks
+
+    return event_marks(sc.events)
+
+
+def _figure_meta(sc) -> dict:
+    """Log metadata the figures use later (`plot LOG`): thrust limit, drag, payload timeline."""
+    v = sc.vehicle
+    payload = " ".join(f"{e.t_s:g}:{e.mass_kg:g}" for e in sc.events if e.type == "payload")
+    meta = {"thrust_max_n": f"{v.thrust_max_n:g}",
+            "drag_lin_n_s_m": " ".join(f"{d:g}" for d in v.drag_lin_n_s_m),
+            "pmrac_mav_version": __version__,
+            "events": json.dumps([[t, text] for t, text in _event_marks(sc)], ensure_ascii=False)}
+    if payload:
+        meta["payload_kg"] = payload
+    return meta
+
+
+def _progress(args):
+    """A one-line progress printer on stderr (silent with ``--quiet``)."""
+    if getattr(args, "quiet", False):
+        return lambda text: None
+    return lambda text: print(f"pmrac-mav {args.command}: {text}", file=sys.stderr, flush=True)
+
+
+def warm_kernels(sc, cfg, architecture: str = "hierarchical", say=None) -> float:
+    """Load (or, on the first run after a change, compile) the closed-loop kernels before timing.
+
+    Flies the first 0.1 s of ``sc`` once, so the real-time factor of the runs
+    that follow excludes compile and cache-load time. Says "compiling kernels"
+    when the on-disk cache does not hold them yet; returns the seconds spent.
+    """
+    from .jit import is_cached
+    from .sim.runner import closed_loop, simulate
+
+    say = say or (lambda text: None)
+    cold = not is_cached(closed_loop)
+    if cold:
+        say("compiling kernels (first run only, typically 15-60 s)")
+    t0 = time.perf_counter()
+    simulate(sc, architecture, cfg, duration_s=min(0.1, sc.duration_s))
+    dt = time.perf_counter() - t0
+    if cold:
+        say(f"kernels compiled in {dt:.1f} s (cached for later runs)")
+    return dt
 
 
 # --------------------------------------------------------------- commands
@@ -88,8 +137,8 @@ def _check_output_paths(log: str | None = None, plot_dir: str | None = None) -> 
     try:
         if log:
             p = Path(log)
-            if p.suffix not in (".csv", ".npz"):
-                raise CliError(f"{log}: the log must end in .csv or .npz")
+            if p.suffix not in (".csv", ".npz", ".ulg"):
+                raise CliError(f"{log}: the log must end in .csv, .npz or .ulg")
             p.parent.mkdir(parents=True, exist_ok=True)
             with p.open("a"):
                 pass
@@ -104,14 +153,17 @@ def cmd_sim(args) -> int:
     from .sim.runner import result_json, simulate
 
     _check_output_paths(args.log, args.plot)
-    sc, cfg = _load(args.scenario, args.config, args.parametrisation, args.seed)
+    sc, cfg = _load(args.scenario, args.config, args.parametrisation, args.seed, args.duration)
+    say = _progress(args)
+    warm_kernels(sc, cfg, args.controller, say)
     res = simulate(sc, args.controller, cfg, duration_s=args.duration)
     j = result_json(res)
+    res.log.meta.update(_figure_meta(sc))
     if args.log:
         p = res.log.save(args.log)
         j["log"] = str(p)
     if args.plot:
-        j["plots"] = [str(p) for p in plot_flight(res.log, args.plot, _event_times(sc))]
+        j["plots"] = [str(p) for p in plot_flight(res.log, args.plot, _event_marks(sc))]
     if args.json:
         print(json.dumps(j))
     else:
@@ -123,24 +175,29 @@ def cmd_sim(args) -> int:
 
 
 def compare(scenario_path, adaptive=DEFAULT_ADAPTIVE, controller_path=None, parametrisation=None,
-            seed=None, duration_s=None, reference_run=True):
+            seed=None, duration_s=None, say=None, reference_run=True):
     """Run the baseline and each adaptive architecture; returns ({arch: json}, {arch: SimResult}, scenario).
 
-    With ``reference_run`` each architecture also flies the scenario without
-    its events (same seed): ``event_deviation_m`` is the peak of the
-    difference of the two position-error histories after the first event
-    (what the events cost, not what the manoeuvre costs).
+    ``say`` (optional) receives one progress line per finished run.  With
+    ``reference_run`` each architecture also flies the scenario without its
+    events (same seed): ``event_deviation_m`` is the peak of the difference
+    of the two position-error histories after the first event (what the
+    events cost, not what the manoeuvre costs).
     """
     from dataclasses import replace
 
     from .sim.metrics import event_deviation
     from .sim.runner import result_json, simulate
 
-    sc, cfg = _load(scenario_path, controller_path, parametrisation, seed)
+    sc, cfg = _load(scenario_path, controller_path, parametrisation, seed, duration_s)
+    say = say or (lambda text: None)
+    warm_kernels(sc, cfg, "hierarchical", say)
     results = {}
     out = {}
     t_ev = min((e.t_s for e in sc.events), default=None)
-    for arch in ("baseline", *adaptive):
+    archs = ("baseline", *adaptive)
+    walls = []
+    for i, arch in enumerate(archs, 1):
         r = simulate(sc, arch, cfg, duration_s=duration_s)
         results[arch] = r
         out[arch] = result_json(r)
@@ -149,17 +206,25 @@ def compare(scenario_path, adaptive=DEFAULT_ADAPTIVE, controller_path=None, para
             r0 = simulate(replace(sc, events=()), arch, cfg, duration_s=duration_s)
             dev = event_deviation(r.log, r0.log, t_ev)
         out[arch]["event_deviation_m"] = dev
+        walls.append(r.wall_s)
+        sim_s = out[arch]["duration_s"]
+        rtf = out[arch]["realtime_factor"]
+        eta = (len(archs) - i) * sum(walls) / len(walls)
+        say(f"[{i}/{len(archs)}] {arch}: {sim_s:.1f} s simulated in {r.wall_s:.2f} s"
+            + (f" ({rtf:.0f}x real time)" if rtf else "") + (f", ETA {eta:.0f} s" if i < len(archs) and eta >= 1.0 else ""))
     return out, results, sc
 
 
 def compare_suite(path, adaptive=DEFAULT_ADAPTIVE, controller_path=None, parametrisation=None,
-                  seed=None, duration_s=None):
+                  seed=None, duration_s=None, say=None):
     """:func:`compare` on every ``*.toml`` scenario of a directory (sorted); {name: out}."""
     files = sorted(Path(path).glob("*.toml"))
     if not files:
         raise CliError(f"{path}: no scenario files (*.toml) in this directory")
     suite = {}
-    for f in files:
+    say = say or (lambda text: None)
+    for k, f in enumerate(files, 1):
+        say(f"scenario {k}/{len(files)}: {f.stem}")
         out, _, sc = compare(str(f), adaptive, controller_path, parametrisation, seed, duration_s)
         suite[sc.name] = {"description": sc.description, "results": out}
     return suite
@@ -255,7 +320,7 @@ def cmd_compare(args) -> int:
         if args.plot:
             raise CliError("--plot takes one scenario file, not a directory")
         suite = compare_suite(args.scenario, adaptive, args.config, args.parametrisation, args.seed,
-                              args.duration)
+                              args.duration, say=_progress(args))
         if args.json:
             print(json.dumps(suite))
         elif args.markdown:
@@ -267,7 +332,7 @@ def cmd_compare(args) -> int:
                 print()
         return EXIT_OK
     out, results, sc = compare(args.scenario, adaptive, args.config, args.parametrisation, args.seed,
-                               args.duration)
+                               args.duration, say=_progress(args))
     if args.json:
         print(json.dumps(out))
     elif args.markdown:
@@ -276,7 +341,9 @@ def cmd_compare(args) -> int:
         print(f"scenario {sc.name}: {sc.description}".rstrip(": "))
         print(compare_table(out))
     if args.plot:
-        files = plot_compare({a: r.log for a, r in results.items()}, args.plot, _event_times(sc), sc.name)
+        for r in results.values():
+            r.log.meta.update(_figure_meta(sc))
+        files = plot_compare({a: r.log for a, r in results.items()}, args.plot, _event_marks(sc), sc.name)
         if not args.json:
             print("plots: " + ", ".join(str(f) for f in files))
     return EXIT_OK
@@ -293,9 +360,15 @@ def cmd_plot(args) -> int:
         log = FlightLog.load(path)
     except (ValueError, KeyError, OSError) as exc:
         raise CliError(f"{path}: not a pmrac-mav flight log ({exc})") from None
-    missing = [c for c in ("t_s", "pos_n", "ref_n") if c not in log.columns]
+    missing = [c for c in ("t_s", "pos_n", "pos_e", "pos_d") if c not in log.columns]
     if missing:
         raise CliError(f"{path}: not a pmrac-mav flight log (missing columns {', '.join(missing)})")
+    if args.vehicle:
+        from .config.vehicle import load_vehicle
+
+        v = load_vehicle(args.vehicle)
+        log.meta["thrust_max_n"] = f"{v.thrust_max_n:g}"
+        log.meta["drag_lin_n_s_m"] = " ".join(f"{d:g}" for d in v.drag_lin_n_s_m)
     _check_output_paths(plot_dir=args.out)
     for f in plot_flight(log, args.out):
         print(f)
@@ -308,11 +381,13 @@ def build_parser() -> argparse.ArgumentParser:
         prog="pmrac-mav",
         description="Quadrotor P-MRAC flight controller with adaptive control allocation, "
                     "and a PX4-like SITL.")
+    p.add_argument("--version", action="version", version=f"pmrac-mav {__version__}")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
 
     def common(sp):
-        sp.add_argument("scenario", help="scenario TOML file (configs/scenarios/...)")
+        sp.add_argument("scenario", help="scenario: a bundled name (hover, thesis_rotor3_wind, ...; an unknown "
+                        "name lists them) or a TOML file")
         sp.add_argument("--config", metavar="FILE", help="controller gains TOML (default: the scenario's, "
                         "else the built-in tuned defaults)")
         sp.add_argument("--parametrisation", choices=PARAMETRISATIONS,
@@ -321,12 +396,14 @@ def build_parser() -> argparse.ArgumentParser:
         sp.add_argument("--duration", type=float, metavar="S", help="simulate only the first S seconds")
         sp.add_argument("--json", action="store_true", help="print one JSON object")
         sp.add_argument("--plot", metavar="DIR", help="write PNG figures to DIR")
+        sp.add_argument("-q", "--quiet", action="store_true", help="no progress lines on stderr")
 
     s = sub.add_parser("sim", help="in-process closed-loop flight of a scenario (no network)")
     common(s)
     s.add_argument("--controller", choices=ARCHITECTURES, default="hierarchical",
                    help="controller architecture (default: hierarchical)")
-    s.add_argument("--log", metavar="FILE", help="write the flight log (.csv or .npz)")
+    s.add_argument("--log", metavar="FILE", help="write the flight log (.csv, .npz, or .ulg for "
+                   "Flight Review / PlotJuggler)")
     s.add_argument("--fail-on-crash", action="store_true", help="exit status 1 if the vehicle crashed")
     s.set_defaults(func=cmd_sim)
 
@@ -338,8 +415,11 @@ def build_parser() -> argparse.ArgumentParser:
     c.set_defaults(func=cmd_compare)
 
     pl = sub.add_parser("plot", help="figures from a flight log")
-    pl.add_argument("log", help="flight log written by 'sim --log' (.csv or .npz)")
+    pl.add_argument("log", help="flight log: 'sim --log' (.csv, .npz, .ulg), the companion's --log, "
+                    "or the SITL's truth log")
     pl.add_argument("-o", "--out", required=True, metavar="DIR", help="output directory")
+    pl.add_argument("--vehicle", metavar="NAME|FILE", help="vehicle for thrust limits and the true disturbance "
+                    "when the log does not record them (e.g. px4_sih_quadx for a companion or truth log)")
     pl.set_defaults(func=cmd_plot)
 
     try:
@@ -354,14 +434,31 @@ def build_parser() -> argparse.ArgumentParser:
         add_runtime = None
     if add_runtime is not None:
         add_runtime(sub)
+    from sitl.px4_hil.cli import add_subcommand as add_px4sim  # PX4's external simulator (px4sim)
+    add_px4sim(sub)
     return p
+
+
+def _stdout_gone() -> int:
+    """The reader of stdout went away (``| head``): stop quietly, without a second error at exit."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+    except (OSError, ValueError):
+        pass
+    return EXIT_OK
 
 
 def main(argv=None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except BrokenPipeError:  # --help | head
+        return _stdout_gone()
     try:
         return int(args.func(args) or 0)
+    except BrokenPipeError:
+        return _stdout_gone()
     except (ConfigError, CliError) as exc:
         print(f"pmrac-mav: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
@@ -374,8 +471,6 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         print("pmrac-mav: interrupted", file=sys.stderr)
         return 130
-    except BrokenPipeError:
-        return EXIT_OK
 
 
 if __name__ == "__main__":

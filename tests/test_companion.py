@@ -16,11 +16,11 @@ import numpy as np
 import pytest
 
 from pmrac_mav.config.sensors import SensorsConfig
-from pmrac_mav.config.vehicle import load_vehicle
 from pmrac_mav.controller import Controller
 from pmrac_mav.core import layout as L
+from pmrac_mav.link.autopilot import AckResult, CommandKind
 from pmrac_mav.runtime.companion import (
-    CommandFailed, CommandTimeout, Companion, CompanionCore, CompanionLog, ConnectionTimeout, RuntimeConfig,
+    CommandFailed, CommandTimeout, Companion, CompanionCore, CompanionLog, ConnectionTimeout, Phase, RuntimeConfig,
     warm_up,
 )
 from pmrac_mav.link.transport import (
@@ -33,11 +33,6 @@ from sitl.mavlink_vehicle import MavlinkVehicle, SitlOptions
 from sitl.plant import Plant
 
 WAIT_S = 120.0  # upper bound on wall time for anything below (slow CI); normally a second or two
-
-
-@pytest.fixture(scope="module")
-def vehicle_cfg():
-    return load_vehicle("configs/vehicles/px4_sih_quadx.toml")
 
 
 @pytest.fixture(scope="module")
@@ -63,6 +58,7 @@ class BridgeLink:
         self.drop = None          # predicate on companion messages to drop (tests)
         self.closed = False
         self._closed = False
+        self.held: list | None = None  # a list: the companion is "stalled", packets wait for it
 
     def feed(self, packet: bytes) -> None:  # the companion sent something
         for m in self._parser.parse_buffer(bytearray(packet)) or []:
@@ -71,10 +67,19 @@ class BridgeLink:
                 self.inbox.append(m)
 
     def send(self, msg) -> None:
-        self.t.feed(msg.pack(self.mav))
+        self.write(msg.pack(self.mav))
 
     def write(self, raw: bytes) -> None:
-        self.t.feed(raw)
+        if self.held is not None:
+            self.held.append(raw)
+        else:
+            self.t.feed(raw)
+
+    def release(self) -> None:
+        """The stalled companion wakes up and reads everything that queued meanwhile."""
+        held, self.held = self.held or [], None
+        for raw in held:
+            self.t.feed(raw)
 
     def read(self) -> list:
         msgs, self.inbox = self.inbox, []
@@ -87,10 +92,11 @@ class BridgeLink:
 class Rig:
     """SITL (lockstep) + companion in one event loop."""
 
-    def __init__(self, vehicle_cfg, ctrl, tmp_path=None, sitl_params=None, lockstep_timeout_s=5.0, **cfg):
+    def __init__(self, vehicle_cfg, ctrl, tmp_path=None, sitl_params=None, lockstep_timeout_s=5.0, clock=None,
+                 **cfg):
         plant = Plant(vehicle_cfg, seed=5, sensors=SensorsConfig(enabled=False))
         self.sitl = MavlinkVehicle(plant, options=SitlOptions(params=sitl_params or {}),
-                                   clock=LockstepClock(timeout_s=lockstep_timeout_s))
+                                   clock=clock or LockstepClock(timeout_s=lockstep_timeout_s))
         self.tr = MemoryTransport(source_system=1, source_component=191,
                                   tlog=(tmp_path / "run.tlog") if tmp_path else None)
         self.link = BridgeLink(self.tr)
@@ -200,7 +206,8 @@ async def test_handshake_takeoff_and_hover(vehicle_cfg, warm_controller, tmp_pat
     tl.close()
     assert {"ATTITUDE_QUATERNION", "SET_ACTUATOR_CONTROL_TARGET", "COMMAND_ACK", "HEARTBEAT"} <= kinds
     # nothing left running
-    assert rig.task.done() and rig.core.phase == "exiting"
+    assert rig.task.done() and rig.core.phase is Phase.DONE
+    assert [(a, b) for _, a, b, _ in rig.core.transitions][-2:] == [("flying", "exiting"), ("exiting", "done")]
 
 
 async def test_lockstep_flight_is_deterministic(vehicle_cfg, warm_controller, tmp_path):
@@ -239,14 +246,17 @@ async def test_stale_attitude_freezes_adaptation_stops_setpoints_and_asks_hold(v
     assert rig.ctrl.S[L.S_FROZEN] == 1.0
     assert rig.mode_commands()[-1] == (PX4_MAIN_AUTO, PX4_AUTO_LOITER)
     n_sp = len(rig.companion_sent("SET_ACTUATOR_CONTROL_TARGET"))
-    rig.polling = True  # telemetry is back: still no motor commands (latched)
-    await rig.until(lambda: rig.sitl.custom_mode == PX4_MODE_HOLD, "autopilot in HOLD")
-    t = rig.sitl.t_s
-    await rig.until(lambda: rig.sitl.t_s > t + 1.0, "1 s more")
+    # a rejected (NaN) attitude sample is no longer answered with the previous command either
+    rig.feed_as(M.MAVLink_attitude_quaternion_message(int(rig.core.latest_time_s * 1000) + 5, float("nan"),
+                                                      0, 0, 0, 0, 0, 0, [0] * 4))
+    rig.polling = True  # telemetry is back: still no motor commands (latched); HOLD acked: the run ends
+    res = await asyncio.wait_for(rig.task, WAIT_S)
+    assert rig.sitl.custom_mode == PX4_MODE_HOLD
     assert len(rig.companion_sent("SET_ACTUATOR_CONTROL_TARGET")) == n_sp
+    assert rig.core.counters["setpoints_withheld"] >= 1
     assert rig.sitl.plant.truth().pos_ned_m[2] < -1.0  # the autopilot's hold controller flies it
-    res = await rig.stop()
-    assert res.safety_hold and res.exit_status == 3
+    assert res.safety_hold and res.exit_status == 3 and res.reason.startswith("safety hold")
+    await rig.stop()
 
 
 async def test_stale_position_on_message_time(vehicle_cfg, warm_controller):
@@ -314,14 +324,71 @@ async def test_autopilot_leaving_offboard_is_noticed_and_logged(vehicle_cfg, war
     await rig.fly_to_hover()
     rig.sitl._set_mode(PX4_MODE_HOLD, "test: pilot took over")
     await rig.until(lambda: rig.core.counters["offboard_left"] == 1, "offboard left noticed")
-    await rig.until(lambda: rig.core._paused, "paused")
+    await rig.until(lambda: rig.core.paused, "paused")
     assert rig.ctrl.S[L.S_FROZEN] == 1.0
     assert any("left OFFBOARD" in m for m in rig.messages)
     assert not rig.core.safety_hold  # not a safety event: the stream goes on so OFFBOARD can resume
     rig.sitl._set_mode(PX4_MODE_OFFBOARD, "test: back")
-    await rig.until(lambda: not rig.core._paused, "resumed")
+    await rig.until(lambda: not rig.core.paused, "resumed")
     assert rig.ctrl.S[L.S_FROZEN] == 0.0
     await rig.stop()
+
+
+async def test_companion_stall_in_real_time_does_not_collapse_the_estimates(vehicle_cfg, warm_controller):
+    """A real-time autopilot flies on its own after ~0.1 s without setpoints (PX4-like; SITL
+    SIM_ACT_LOSS_T); the stalled companion then answers a backlog of samples. Without the setpoint-gap
+    freeze this reproduced the field failure: four 0.2 s stalls in a rotor-3 fault + wind hover took
+    lambda_hat_1 from 1.00 to 0.31 and others to their 1.2 bound. Now the estimates hold."""
+    from sitl.clock import RealTimeClock
+
+    rig = Rig(vehicle_cfg, warm_controller, lockstep=False, clock=RealTimeClock(),
+              sitl_params={"SIM_WIND_SPD": 3.0, "SIM_WIND_DIR": 270.0, "SIM_MOT3_EFF": 0.8})
+    await rig.fly_to_hover()
+    lam0 = rig.ctrl.estimates().lambda_hat.copy()
+    lo, hi = lam0.copy(), lam0.copy()
+    for _ in range(4):
+        rig.link.held = []
+        await asyncio.sleep(0.2)         # the companion stalls 0.2 s of wall time
+        rig.link.release()
+        t_end = time.monotonic() + 0.8
+        while time.monotonic() < t_end:
+            lam = rig.ctrl.estimates().lambda_hat
+            lo, hi = np.minimum(lo, lam), np.maximum(hi, lam)
+            await asyncio.sleep(0.01)
+    assert rig.sitl.stats["actuator_stale"] >= 3      # the autopilot really flew without us
+    assert rig.core.counters["setpoint_gaps"] >= 3
+    assert np.all(lam0 - lo < 0.05) and np.all(hi - lam0 < 0.05), (lam0, lo, hi)
+    res = await rig.stop()
+    assert res.flew and not res.safety_hold
+
+
+async def test_signed_link_flies_and_unsigned_frames_are_never_acted_on(vehicle_cfg, warm_controller):
+    from pmrac_mav.link.signing import enable_signing
+
+    key = bytes(range(100, 132))
+    rig = Rig(vehicle_cfg, warm_controller)
+    rig.tr.enable_signing(key, link_id=1)
+    enable_signing(rig.link.mav, key, link_id=2)      # the autopilot's end signs ...
+    enable_signing(rig.link._parser, key)             # ... and checks what the companion sends
+    await rig.fly_to_hover()
+    assert rig.link._parser.signing_stats.accepted > 100 and rig.link._parser.signing_stats.dropped == 0
+    rig.polling = False
+    await asyncio.sleep(0.05)
+    t_ms = int(rig.core.latest_time_s * 1000)
+    n_sp = len(rig.companion_sent("SET_ACTUATOR_CONTROL_TARGET"))
+    # believable but unsigned telemetry with the autopilot's ids (the 3 m position push of the attack)
+    for k in range(50):
+        rig.feed_as(M.MAVLink_local_position_ned_message(t_ms + 1 + k, 3.0, 0, -2, 0, 0, 0))
+        rig.feed_as(M.MAVLink_attitude_quaternion_message(t_ms + 1 + k, 1, 0, 0, 0, 0, 0, 0, [0] * 4))
+    rig.feed_as(M.MAVLink_heartbeat_message(M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_PX4, 0, 0, 3, 3))
+    await asyncio.sleep(0.05)
+    assert rig.tr.signing_stats.unsigned == 101
+    assert len(rig.companion_sent("SET_ACTUATOR_CONTROL_TARGET")) == n_sp
+    assert rig.core.latest_time_s * 1000 == pytest.approx(t_ms, abs=1)
+    assert abs(rig.core._pos[0]) < 0.5  # the forged 3 m never reached the controller
+    rig.polling = True
+    res = await rig.stop()
+    assert res.flew and not res.safety_hold
 
 
 # --------------------------------------------------------------------------- handshake failures
@@ -334,11 +401,12 @@ async def test_no_autopilot_is_a_connection_timeout(warm_controller):
 
 async def test_offboard_refused_is_retried_then_a_typed_error(vehicle_cfg, warm_controller):
     rig = Rig(vehicle_cfg, warm_controller, command_retries=3)
-    rig.sitl._cmd_do_set_mode = lambda p: (M.MAV_RESULT_DENIED, [])  # this autopilot never agrees
+    rig.sitl.commander.set_mode_command = lambda *p: M.MAV_RESULT_DENIED  # this autopilot never agrees
     await rig.start()
     with pytest.raises(CommandFailed) as err:
         await asyncio.wait_for(rig.task, WAIT_S)
-    assert err.value.command == M.MAV_CMD_DO_SET_MODE and err.value.result == M.MAV_RESULT_DENIED
+    assert err.value.kind is CommandKind.OFFBOARD and err.value.result is AckResult.DENIED
+    assert "refused SET_MODE(OFFBOARD): denied" in str(err.value)
     assert len(rig.mode_commands()) == 3
     rig._driver.cancel()
     assert not rig.sitl.armed
@@ -355,13 +423,58 @@ async def test_unanswered_arm_times_out_with_a_typed_error(vehicle_cfg, warm_con
     rig._driver.cancel()
 
 
+async def test_one_old_timestamp_frame_is_an_outlier_not_a_clock_reset(vehicle_cfg, warm_controller):
+    rig = Rig(vehicle_cfg, warm_controller)
+    await rig.fly_to_hover()
+    rig.polling = False
+    await asyncio.sleep(0.05)
+    t_last = rig.core.latest_time_s
+    nan = float("nan")
+    rig.feed_as(M.MAVLink_attitude_quaternion_message(100, 1, 0, 0, 0, 0, 0, 0, [0] * 4))    # one old frame
+    rig.feed_as(M.MAVLink_local_position_ned_message(100, 0, 0, -2, 0, 0, 0))
+    for k in range(20):  # NaN frames from the past or the future do not move the clock either
+        rig.feed_as(M.MAVLink_attitude_quaternion_message(200 + k, nan, 0, 0, 0, 0, 0, 0, [0] * 4))
+        rig.feed_as(M.MAVLink_attitude_quaternion_message(int(t_last * 1000) + 5000 + k, nan, 0, 0, 0, 0, 0, 0,
+                                                          [0] * 4))
+    await rig.until(lambda: rig.core.counters["rejected_nonfinite"] >= 40, "rejections")
+    assert not rig.core.safety_hold and rig.core.counters["time_resets"] == 0
+    assert rig.core.counters["time_outliers"] == 2 and rig.core.latest_time_s == t_last
+    rig.polling = True
+    t = rig.sitl.t_s
+    await rig.until(lambda: rig.sitl.t_s > t + 0.5, "0.5 s more flight")
+    assert rig.core.flying and not rig.core.safety_hold
+    res = await rig.stop()
+    assert not res.safety_hold and res.exit_status == 0
+
+
 async def test_autopilot_clock_reset_in_flight_is_a_safety_hold(vehicle_cfg, warm_controller):
     rig = Rig(vehicle_cfg, warm_controller)
     await rig.fly_to_hover()
     rig.polling = False
     await asyncio.sleep(0.05)
-    rig.feed_as(M.MAVLink_attitude_quaternion_message(100, 1, 0, 0, 0, 0, 0, 0, [0] * 4))  # t = 0.1 s
+    n = rig.cfg.clock_reset_samples
+    for k in range(n):  # a rebooted autopilot: consistent samples on a new clock
+        rig.feed_as(M.MAVLink_attitude_quaternion_message(100 + 4 * k, 1, 0, 0, 0, 0, 0, 0, [0] * 4))
     await rig.until(lambda: rig.core.safety_hold, "safety hold")
-    assert rig.core.counters["time_resets"] == 1
+    assert rig.core.counters["time_resets"] == 1 and rig.core.counters["time_outliers"] == n - 1
     rig.polling = True
     await rig.stop()
+
+
+def test_companion_log_as_ulog(tmp_path):
+    pytest.importorskip("pyulog")
+    from pyulog import ULog
+
+    log = CompanionLog(None, {"source": "test"}, ulog=tmp_path / "c.ulg")
+    for k in range(3):
+        log.write({"t_s": 1.0 + 0.02 * k, "pos_n": 0.1 * k, "pos_d": -2.0, "lambda_hat_3": 0.8, "armed": True,
+                   "cmd_1": 0.5, "safety_hold": False})
+    log.event("phase flying -> safety_hold: test", "WARNING")
+    log.close()
+    u = ULog(str(tmp_path / "c.ulg"))
+    pos = u.get_dataset("vehicle_local_position").data
+    assert list(pos["timestamp"]) == [1_000_000, 1_020_000, 1_040_000]
+    assert pos["x"][2] == pytest.approx(0.2, abs=1e-6)
+    comp = u.get_dataset("pmrac_companion").data
+    assert list(comp["armed"]) == [1, 1, 1] and comp["cmd[0]"][0] == pytest.approx(0.5)
+    assert any("safety_hold" in m.message for m in u.logged_messages)
