@@ -110,10 +110,15 @@ def fly(controller, quad_params, duration_s: float):
     from rotorpy.trajectories.circular_traj import ThreeDCircularTraj
     from rotorpy.vehicles.multirotor import Multirotor
 
-    vehicle = Multirotor(quad_params, control_abstraction="cmd_motor_thrusts")
-    env = Environment(vehicle=vehicle, controller=controller,
-                      trajectory=ThreeDCircularTraj(radius=np.array([1.0, 1.0, 0.0]),
-                                                    freq=np.array([0.2, 0.2, 0.0])), sim_rate=1000)
+    traj = ThreeDCircularTraj(radius=np.array([1.0, 1.0, 0.0]), freq=np.array([0.2, 0.2, 0.0]))
+    # start in hover on the trajectory (RotorPy's default initial state spins the rotors at
+    # another vehicle's hover speed and puts the vehicle 1 m off the circle)
+    w_hover = (quad_params["mass"] * 9.81 / (4 * quad_params["k_eta"])) ** 0.5
+    initial = {"x": np.array(traj.update(0.0)["x"], dtype=float), "v": np.zeros(3),
+               "q": np.array([0.0, 0.0, 0.0, 1.0]), "w": np.zeros(3), "wind": np.zeros(3),
+               "rotor_speeds": np.full(4, w_hover)}
+    vehicle = Multirotor(quad_params, initial_state=initial, control_abstraction="cmd_motor_thrusts")
+    env = Environment(vehicle=vehicle, controller=controller, trajectory=traj, sim_rate=1000)
     a = time.perf_counter()
     res = env.run(t_final=duration_s, terminate=False, plot=False, animate_bool=False, verbose=False)
     wall = time.perf_counter() - a
