@@ -13,6 +13,13 @@ state at its start; the update laws use the error at its end, forward Euler.
 
 Every θ̂ is updated through the Lavretsky–Wise projection; every
 effectiveness estimate is saturated to ``[λ_min, λ_max]`` in rotor space.
+
+Beyond the thesis (docs/ADAPTIVE_EDGES.md): the thrust-channel λ̂ law learns
+from the vertical predictor error only (``P_LAM_HORIZ``), and θ̂_d,pos,D
+leaks to zero (``P_D_LEAK_D``), so that the collective (mass-ambiguous)
+effectiveness, the per-rotor pattern and the disturbance stay apart; the
+gains in ``P`` are already normalised to the vehicle by
+:func:`pmrac_mav.controller.build_parameters`.
 """
 
 from __future__ import annotations

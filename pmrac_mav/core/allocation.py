@@ -5,6 +5,12 @@
 Sherman–Morrison form of ``D + 1 vᵀ`` for ``hierarchical`` (28), the identity
 for ``baseline``.  Saturation follows PX4's sequential desaturation (roll and
 pitch first, then thrust, yaw last).
+
+The caller (:func:`pmrac_mav.core.step.inner_step`) hands these kernels the
+estimates floored at the allocation floor (``P_ALLOC_LMIN``, 0.5 by default),
+so rule (19) only acts for a floor below ``inverse_threshold``; and when the
+``Λ̂⁻¹``-weighted allocation cannot deliver half of ``T_c`` it allocates that
+step with the static mixer (docs/ADAPTIVE_EDGES.md, items 1–2).
 """
 
 from __future__ import annotations
