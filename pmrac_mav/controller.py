@@ -15,6 +15,7 @@ or both at once with :meth:`step`.  The math lives in :mod:`pmrac_mav.core`.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -25,6 +26,43 @@ from .config.vehicle import VehicleConfig
 from .core import layout as L
 from .core.step import inner_step, outer_step
 from .model import effectiveness as eff
+
+
+#: Floor of the effectiveness the allocator acts on (the estimate itself keeps
+#: ``lambda_min``): a rotor estimated as lost still gets at most 1/0.5 of its
+#: nominal share, so it keeps being commanded and shows when it works again.
+ALLOC_LAMBDA_FLOOR = 0.5
+#: Bandwidth (rad/s) of the low-pass through which θ̂_d,pos enters f_c.
+CANCEL_BANDWIDTH_RAD_S = 0.0
+
+
+#: The adaptation gains of the configuration are those of the reference
+#: vehicle (the PX4 SIH quad: 1 kg, J = diag(0.025, 0.025, 0.030) kg m²,
+#: 0.2 m arm offsets, κ = 0.02 m).  Each law's gain is rescaled by the
+#: vehicle's input gain so that the estimator bandwidths, which go as
+#: Γ·|B|², are the same on every vehicle; without it a 0.5 kg quad with
+#: J = 0.003 kg m² adapts 3–4× faster and rings at the control rate.
+REF_MASS_KG = 1.0
+REF_INERTIA_KG_M2 = (0.025, 0.025, 0.030)
+
+
+def _att_lambda_metric(W_M: np.ndarray, J: np.ndarray, hover_thrust_n: float) -> float:
+    """``Σ_i |J⁻¹ W_M[:, i]|² s_h²``: the hover excitation of the attitude λ̂ law (its loop gain per Γ)."""
+    G = np.linalg.solve(J, W_M) * hover_thrust_n
+    return float((G ** 2).sum())
+
+
+def _ref_att_lambda_metric() -> float:
+    r, k = 0.2, 0.02
+    W = np.array([[r, -r, -r, r], [r, -r, r, -r], [k, k, -k, -k]])
+    return _att_lambda_metric(W, np.diag(REF_INERTIA_KG_M2), REF_MASS_KG * 9.80665 / 4.0)
+
+
+#: Weight of the horizontal predictor error in the thrust-channel λ̂ law
+#: (0: the collective learns from the vertical channel only).
+LAMBDA_HORIZONTAL_WEIGHT = 0.0
+#: Leakage (1/s) of the vertical disturbance estimate θ̂_d,pos,D towards 0.
+VERTICAL_DISTURBANCE_LEAK_1_S = 0.5
 
 
 class ControllerError(ValueError):
@@ -38,8 +76,30 @@ def _state_limit(limit, gain) -> np.ndarray:
     return np.where(k > 0.0, lim / np.where(k > 0.0, k, 1.0), 0.0)
 
 
+def _design_constants() -> tuple:
+    return (ALLOC_LAMBDA_FLOOR, CANCEL_BANDWIDTH_RAD_S, LAMBDA_HORIZONTAL_WEIGHT, VERTICAL_DISTURBANCE_LEAK_1_S)
+
+
+@functools.lru_cache(maxsize=32)
+def _build_parameters_cached(vehicle, config, architecture, constants) -> np.ndarray:
+    P = _build_parameters(vehicle, config, architecture)
+    P.flags.writeable = False
+    return P
+
+
 def build_parameters(vehicle: VehicleConfig, config: ControllerConfig, architecture: str) -> np.ndarray:
-    """Pack the parameter vector ``P`` (see :mod:`pmrac_mav.core.layout`)."""
+    """Pack the parameter vector ``P`` (see :mod:`pmrac_mav.core.layout`); a fresh array.
+
+    Memoised on (vehicle, config, architecture, the design constants above):
+    a campaign builds the same controller thousands of times.
+    """
+    try:
+        return _build_parameters_cached(vehicle, config, architecture, _design_constants()).copy()
+    except TypeError:  # an unhashable (hand-built) configuration
+        return _build_parameters(vehicle, config, architecture)
+
+
+def _build_parameters(vehicle: VehicleConfig, config: ControllerConfig, architecture: str) -> np.ndarray:
     if architecture not in ARCHITECTURES:
         raise ControllerError(f"architecture must be one of {', '.join(ARCHITECTURES)}, got {architecture!r}")
     if vehicle.n_rotors != 4:
@@ -101,10 +161,17 @@ def build_parameters(vehicle: VehicleConfig, config: ControllerConfig, architect
     put(L.P_KPRED_ATT, a.k_pred)
     put(L.P_KPRED_POS, p.k_pred)
     put(L.P_G_AP_ATT, a.gamma_theta_ap)
-    put(L.P_G_D_ATT, a.gamma_theta_d)
-    put(L.P_G_L_ATT, a.gamma_lambda)
+    # θ̂_d,att: bandwidth √Γ / J_ii  ->  Γ scaled by (J_ii / J_ref,ii)²
+    put(L.P_G_D_ATT, np.asarray(a.gamma_theta_d, dtype=float)
+        * (np.diag(J) / np.asarray(REF_INERTIA_KG_M2)) ** 2)
+    att_scale = _ref_att_lambda_metric() / _att_lambda_metric(W_M, J, vehicle.mass_kg * 9.80665 / 4.0)
+    put(L.P_G_L_ATT, a.gamma_lambda * att_scale)
     put(L.P_G_AP_POS, p.gamma_theta_ap)
-    put(L.P_G_D_POS, p.gamma_theta_d)
+    # Γ_d,pos acts per unit mass²: θ̂_d/m (the disturbance acceleration) then
+    # adapts at the same rate on every vehicle (√Γ/m would otherwise set the
+    # estimator's natural frequency, doubling it on a 0.5 kg quad and making
+    # it ring at the outer-loop rate).  The default vehicle has m = 1 kg.
+    put(L.P_G_D_POS, np.asarray(p.gamma_theta_d, dtype=float) * (vehicle.mass_kg / REF_MASS_KG) ** 2)
     put(L.P_G_L_POS, p.gamma_lambda)
     put(L.P_AP_MAX_ATT, a.theta_ap_max)
     put(L.P_D_MAX_ATT, a.theta_d_max)
@@ -120,6 +187,10 @@ def build_parameters(vehicle: VehicleConfig, config: ControllerConfig, architect
     put(L.P_EMOD, ad.e_mod)
     put(L.P_DT_MIN, config.dt_min_s)
     put(L.P_DT_MAX, config.dt_max_s)
+    put(L.P_ALLOC_LMIN, getattr(ad, "allocation_lambda_floor", ALLOC_LAMBDA_FLOOR))
+    put(L.P_CANCEL_W, getattr(ad, "cancel_bandwidth_rad_s", CANCEL_BANDWIDTH_RAD_S))
+    put(L.P_LAM_HORIZ, getattr(ad, "lambda_horizontal_weight", LAMBDA_HORIZONTAL_WEIGHT))
+    put(L.P_D_LEAK_D, getattr(ad, "vertical_disturbance_leak_1_s", VERTICAL_DISTURBANCE_LEAK_1_S))
     put(L.P_ARCH, ARCHITECTURES.index(architecture))
     put(L.P_PARAM, PARAMETRISATIONS.index(ad.parametrisation))
     return P
@@ -158,6 +229,9 @@ class Estimates:
     e_att_rad_s: np.ndarray         # attitude predictor error (w - ŵ)
     allocation_fallbacks: int
     rejected_inputs: int
+    collective_hat: float = 1.0     # mean of diag(Λ̂): thrust effectiveness, mass-ambiguous in hover
+    pattern_hat: np.ndarray = None  # diag(Λ̂) / collective: per-rotor pattern (observable from torques)
+    allocation_static_steps: int = 0  # inner steps allocated with the static mixer (infeasible demand)
 
     def as_dict(self) -> dict:
         return {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in self.__dict__.items()}
@@ -257,6 +331,13 @@ class Controller:
         def g(i, n):
             return S[i:i + n].copy()
 
+        # In hover a uniform efficiency loss and an added mass (or a steady
+        # vertical force) are the same thing to the thrust channel: the mean
+        # of λ̂ is reported as a collective, mass-ambiguous effectiveness, and
+        # the per-rotor pattern (what the torques observe) separately.
+        lam = g(L.S_LAM_HAT, 4)
+        coll = float(lam.mean())
+
         return Estimates(
             lambda_hat=g(L.S_LAM_HAT, 4),
             lambda_att=g(L.S_LAM_ATT, 4),
@@ -269,4 +350,7 @@ class Controller:
             e_att_rad_s=g(L.S_E_ATT, 3),
             allocation_fallbacks=int(S[L.S_FALLBACKS]),
             rejected_inputs=int(S[L.S_REJECTED]),
+            collective_hat=coll,
+            pattern_hat=lam / coll if coll > 0.0 else np.ones(4),
+            allocation_static_steps=int(S[L.S_ALLOC_STATIC]),
         )
