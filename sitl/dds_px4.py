@@ -80,7 +80,7 @@ def instance_free(n: int) -> bool:
                 fcntl.flock(fh, fcntl.LOCK_UN)
         except OSError:
             return False
-    for port in (14580 + n, 18570 + n):
+    for port in (14540 + n, 14580 + n, 18570 + n):
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sk:
             try:
                 sk.bind(("127.0.0.1", port))
@@ -89,8 +89,9 @@ def instance_free(n: int) -> bool:
     return True
 
 
-def free_instance(first: int = 10, last: int = 60) -> int:
-    """The first PX4 SITL instance number in ``first..last`` that nobody uses."""
+def free_instance(first: int = 1, last: int = 9) -> int:
+    """The first PX4 SITL instance number in ``first..last`` that nobody uses (instances >= 10 would
+    send their onboard link to 14550+, the ground-station port every instance uses)."""
     for n in range(first, last + 1):
         if instance_free(n):
             return n
