@@ -73,3 +73,76 @@ def test_px4_flies_thesis_rotor3_wind_on_the_plant():
     sim = res["simulator"]
     assert not sim["crashed"] and sim["events_applied"] == 2
     _ekf_healthy(res)
+
+
+# --------------------------------------------------------------------------- the companion through PX4
+def _short_fault_scenario(tmp_path: Path) -> Path:
+    """thesis_rotor3_wind compressed: hover at 2 m, 3 m/s east wind at 2 s, rotor 3 -> 0.8 at 6 s, 16 s."""
+    f = tmp_path / "px4_rotor3_wind_short.toml"
+    f.write_text(f"""
+name = "px4_rotor3_wind_short"
+duration_s = 16.0
+seed = 13
+vehicle = "{(SCEN.parent / 'vehicles' / 'px4_sih_quadx.toml').as_posix()}"
+[initial]
+position_ned_m = [0.0, 0.0, -2.0]
+on_ground = false
+[reference]
+kind = "hover"
+position_ned_m = [0.0, 0.0, -2.0]
+[[events]]
+t_s = 2.0
+type = "wind"
+speed_m_s = 3.0
+from_deg = 270.0
+[[events]]
+t_s = 6.0
+type = "rotor"
+motor = 3
+efficiency = 0.8
+""")
+    return f
+
+
+def _fly_companion(scenario: Path, tmp_path: Path, output: str, controller: str) -> dict:
+    from pmrac_mav.runtime.fly_px4 import fly_px4_companion
+
+    res = fly_px4_companion(scenario, output=output, controller=controller, log_dir=tmp_path / f"{output}-{controller}",
+                            say=lambda text: print(f"  {text}"))
+    keys = ("controller", "output", "duration_s", "pos_err_peak_m", "pos_err_rms_m", "post_event_peak_m",
+            "lambda_hat_final", "lambda_hat_err_after_fault", "theta_d_pos_hat_final_n", "crashed", "left_offboard",
+            "inner_loop_hz", "latency_p50_us", "latency_p99_us", "plant_lockstep_realtime_factor",
+            "px4_disarmed_after_landing")
+    print(json.dumps({k: res.get(k) for k in keys}))
+    return res
+
+
+def test_companion_through_px4_actuators_dds_holds_the_fault(tmp_path):
+    """The companion (``actuators-dds``) flies real PX4 on the plant: take-off, hover, wind, rotor 3 at
+    0.8, land. λ̂₃ within 0.03 of 0.8 from 5 s after the fault; the hierarchical controller's post-event
+    peak well below the baseline's flown the same way (measured 0.5x on the full thesis_rotor3_wind,
+    not the in-process 1/3: see the README); no crash; PX4 lands and disarms."""
+    if not os.environ.get("MICROXRCE_AGENT"):
+        pytest.skip("needs the Micro XRCE-DDS agent: set MICROXRCE_AGENT to the MicroXRCEAgent binary")
+    pytest.importorskip("cyclonedds", reason="needs the dds extra: pip install 'pmrac-mav[dds]'")
+    sc = _short_fault_scenario(tmp_path)
+    hier = _fly_companion(sc, tmp_path, "actuators-dds", "hierarchical")
+    base = _fly_companion(sc, tmp_path, "actuators-dds", "baseline")
+    for r in (hier, base):
+        assert not r["crashed"] and r["px4_disarmed_after_landing"] and not r["left_offboard"], r
+        assert r["duration_s"] >= 15.9
+    (lam3,) = hier["lambda_hat_err_after_fault"]
+    assert lam3["motor"] == 3 and lam3["max_abs_err"] <= 0.03, lam3
+    ratio = hier["post_event_peak_m"] / base["post_event_peak_m"]
+    print(f"post-event peak: hierarchical {hier['post_event_peak_m']:.3f} m, baseline "
+          f"{base['post_event_peak_m']:.3f} m, ratio {ratio:.2f}")
+    assert ratio <= 0.75
+
+
+def test_companion_through_px4_rates_mavlink(tmp_path):
+    """``rates-mavlink``: PX4's rate loop and allocation under the companion's outer loops."""
+    res = _fly_companion(_short_fault_scenario(tmp_path), tmp_path, "rates-mavlink", "hierarchical")
+    assert not res["crashed"] and res["px4_disarmed_after_landing"] and not res["left_offboard"], res
+    assert res["duration_s"] >= 15.9
+    assert res["post_event_peak_m"] <= 0.5
+    assert res["lambda_hat_final"] is None        # PX4 allocates: no effectiveness estimate

@@ -26,7 +26,9 @@ its own process or thread and each ended again (processes by PID):
 
 The summary has the keys of ``pmrac-mav fly`` (metrics on scenario time from
 the plant's *truth* against the scenario reference) plus what only this path
-has: ``lambda_hat_err_after_fault`` (largest ``|λ̂ - λ|`` of each faulted rotor
+has: ``post_event_peak_debiased_m`` (the post-event peak with the mean error
+of the hover before the first event removed: EKF2's frame sits a few cm off
+the truth), ``lambda_hat_err_after_fault`` (largest ``|λ̂ - λ|`` of each faulted rotor
 from 5 s after its event to the next event or the end, from the companion's
 log), the lockstep real-time factor and PX4 answer latency, the DDS inner-loop
 rate the companion achieved.
@@ -427,6 +429,13 @@ def summarise_px4(sc, truth_path: Path, comp_log: Path, scen_s: float, climb_s: 
                    post_event_peak_m=(float(norm[t >= first].max()) if first is not None and np.any(t >= first)
                                       else None),
                    settle_s=settle_time(t, norm, last if last is not None else 0.0, SETTLE_BAND_M))
+        # EKF2's local frame sits a few cm off the truth (its origin is a noisy GPS fix, its height the
+        # barometer's): the same peak with the mean error of the hover before the first event removed
+        pre = t < first if first is not None else np.zeros(t.shape, bool)
+        if pre.sum() > 10 and np.any(~pre):
+            bias = err[pre].mean(axis=0)
+            out["pre_event_bias_ned_m"] = [round(float(v), 4) for v in bias]
+            out["post_event_peak_debiased_m"] = float(np.linalg.norm(err[~pre] - bias, axis=1).max())
         m = np.isfinite(truth["scenario_t_s"]) & (truth["scenario_t_s"] <= scen_s + 1e-6)
         out["lambda_true_final"] = [float(truth[f"lambda_true_{i}"][m][-1]) for i in range(1, 5)]
     out["crashed"] = bool(simsum.get("crashed"))
@@ -497,6 +506,9 @@ def fly_px4_command(args) -> int:
             extra.append(f"λ̂_{e['motor']} vs {e['efficiency']:g} from t={e['from_s']:g} s: max |err| "
                          f"{e['max_abs_err']:.3f}, final {e['final']:.3f}")
         lines = [format_summary(res)] + [f"{'after fault':<36}  {x}" for x in extra]
+        if res.get("post_event_peak_debiased_m") is not None:
+            lines.append(f"{'peak after first event, debiased':<36}  {res['post_event_peak_debiased_m']:.3f} m "
+                         f"(hover bias before it {res['pre_event_bias_ned_m']} m NED)")
         lines.append(f"{'real PX4':<36}  instance {res['px4_instance']}, plant lockstep "
                      f"{res.get('plant_lockstep_realtime_factor')}x, inner loop {res.get('inner_loop_hz')} Hz, "
                      f"crashed {res.get('crashed')}, disarmed after landing {res.get('px4_disarmed_after_landing')}")
