@@ -61,6 +61,7 @@ from __future__ import annotations
 
 import asyncio
 import math
+import sys
 import threading
 import time
 
@@ -106,7 +107,7 @@ IN = {  # what the link writes
 INNER_SOURCES = ("odometry", "imu")
 DEFAULT_POSITION_HZ = 50.0  # position samples (outer loop) until a STREAM_RATE command says otherwise
 OFFBOARD_PERIOD_S = 0.05   # offboard_control_mode at 20 Hz (PX4 needs > 2 Hz)
-NO_VERSION_TIMEOUT_S = 3.0
+SWITCH_INTERVAL_S = 0.0005
 
 
 def motor_map(rotor_xy) -> tuple[int, ...]:
@@ -206,6 +207,10 @@ class DdsAutopilot(AutopilotLink):
     # -- lifecycle -----------------------------------------------------------
     async def open(self) -> None:
         self._loop = asyncio.get_running_loop()
+        # cyclonedds delivers samples on its own threads: a short GIL switch interval lets the event
+        # loop take over a handed-over sample promptly (Python's default is 5 ms)
+        if sys.getswitchinterval() > SWITCH_INTERVAL_S:
+            sys.setswitchinterval(SWITCH_INTERVAL_S)
         self.dp = Participant(self.domain_id, interface=self.interface, peers=self.peers, namespace=self.namespace)
         self._msgs = self.dp.msgs
         for key, (base, msg) in IN.items():
