@@ -99,3 +99,42 @@ def test_missing_dds_extra_is_one_line_and_exit_2(tmp_path):
         assert r.returncode == 2, (args, r.stderr)
         assert "pip install 'pmrac-mav[dds]'" in _one_line_error(r.stderr), r.stderr
         assert time.monotonic() - t0 < 100
+
+
+@pytest.mark.slow
+def test_autopilot_lost_over_dds_is_a_safety_hold(tmp_path):
+    """The SITL (the DDS autopilot) dies in flight: the companion stops its setpoints and asks HOLD,
+    as over MAVLink."""
+    dom = _domain(3)
+    scen = str(ROOT / "configs" / "scenarios" / "takeoff_hover.toml")
+    run_err = tmp_path / "run.err"
+    sitl = subprocess.Popen(CLI + ["sitl", "--dds-domain", str(dom), "--scenario", scen, "--quiet"], cwd=ROOT,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    comp = None
+    try:
+        with run_err.open("w") as err:
+            # a generous staleness limit: a loaded CI machine can stall a real-time SITL for a while
+            comp = subprocess.Popen(CLI + ["run", "--output", "actuators-dds", "--dds-domain", str(dom), "--arm",
+                                           "--offboard", "--scenario", scen, "--attitude-timeout", "2",
+                                           "--position-timeout", "2"], cwd=ROOT,
+                                    stdout=subprocess.DEVNULL, stderr=err)
+            end = time.monotonic() + 150
+            while time.monotonic() < end and "flying:" not in run_err.read_text():
+                assert comp.poll() is None, run_err.read_text()[-2000:]
+                time.sleep(0.2)
+            assert "flying:" in run_err.read_text(), run_err.read_text()[-2000:]
+            time.sleep(2.0)
+            sitl.kill()  # by PID
+            sitl.wait(timeout=10)
+            rc = comp.wait(timeout=60)
+        text = run_err.read_text()
+        # safety hold first (exit 3), then, as over MAVLink, the autopilot's liveness signal is lost for
+        # good (exit 1, one line) if the process is not stopped before
+        assert rc in (1, 3), text[-2000:]
+        assert "SAFETY: no" in text and "motor setpoints stopped" in text and "HOLD" in text, text[-2000:]
+        assert "Traceback" not in text
+    finally:
+        for p in (comp, sitl):
+            if p is not None and p.poll() is None:
+                p.kill()
+                p.wait(timeout=10)
