@@ -9,13 +9,13 @@ messages, taken from :mod:`.px4_msgs`):
 ==========================================  ===========================================
 ``rt/fmu/out/vehicle_odometry``             PositionSample (NED) and, with
                                             ``inner="odometry"``, AttitudeSample (q, ω)
-``rt/fmu/out/sensor_combined``              ``inner="imu"``: AttitudeSample at IMU
-                                            rate: gyro + attitude propagated from the
-                                            latest odometry quaternion
+``rt/fmu/out/sensor_combined``              ``inner="imu"``: AttitudeSample per IMU
+                                            sample PX4 sends: gyro + attitude propagated
+                                            from the latest odometry quaternion
 ``rt/fmu/out/vehicle_status_v2``            VehicleStatus (armed, nav_state → mode)
 ``rt/fmu/out/vehicle_land_detected``        LandedState
 ``rt/fmu/out/vehicle_command_ack_v1``       CommandAck (to our system/component only)
-``rt/fmu/in/offboard_control_mode``         direct_actuator = true, ≥ 10 Hz
+``rt/fmu/in/offboard_control_mode``         direct_actuator = true, 20 Hz
 ``rt/fmu/in/actuator_motors``               MotorCommand: control[0..3], NaN = stopped
 ``rt/fmu/in/vehicle_command``               OFFBOARD / HOLD / LAND / ARM / DISARM
 ``rt/fmu/in/vehicle_thrust_setpoint``       collective thrust (mean of the motor
@@ -46,8 +46,8 @@ STREAM_RATE command is therefore acknowledged locally (counted as
 samples (default 50 Hz) and attitude samples are the first sample of each
 period of the sample clock (a bucket rule on the stamp), which is also how
 the bundled SITL's DDS face knows which sample is the outer loop's.
-:attr:`DdsAutopilot.notes` says what rates to expect. Estimates for a ground station have no PX4 DDS topic and are dropped
-(counted).
+:attr:`DdsAutopilot.notes` says what rates to expect. Estimates for a ground
+station have no PX4 DDS topic and are dropped (counted).
 
 Liveness and errors: PX4 publishes ``vehicle_status`` about twice a second;
 the companion's staleness checks work on the samples as with MAVLink. If
@@ -201,7 +201,7 @@ class DdsAutopilot(AutopilotLink):
         self.t_open_s = None
         self.notes = (f"DDS domain {self.domain_id}: inner loop on "
                       + ("vehicle_odometry (PX4 default 100 Hz)" if inner == "odometry"
-                         else "sensor_combined (IMU rate) with attitude propagated from vehicle_odometry")
+                         else "sensor_combined (PX4 default 100 Hz) with attitude propagated from vehicle_odometry")
                       + "; stream rates are set in PX4's dds_topics.yaml, not by commands")
 
     # -- lifecycle -----------------------------------------------------------
