@@ -268,6 +268,9 @@ def build_parser() -> argparse.ArgumentParser:
         add_bench = None
     if add_bench is not None:
         add_bench(sub)
+    from .campaign.cli import add_subcommand as add_campaign
+
+    add_campaign(sub)
     try:
         from .runtime.cli import add_subcommands as add_runtime
     except ImportError:

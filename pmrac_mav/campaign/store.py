@@ -1,0 +1,214 @@
+"""The results of a campaign on disk: a Parquet dataset that a kill cannot corrupt.
+
+Layout of a campaign directory::
+
+    DIR/campaign.json          what was flown: spec path, spec text, identity hash, controllers
+    DIR/results/*.parquet      one file per finished chunk of flights, one row per flight
+
+A chunk's file is written under a hidden temporary name, flushed to disk
+(``fsync``) and renamed into place (atomic on POSIX), so at any instant the
+dataset holds only complete files: a kill loses at most the flights still in
+flight, and a half-written temporary file is never read (it is deleted on the
+next run).  A file that cannot be read anyway (damaged by something else) is
+set aside as ``*.parquet.corrupt`` with a warning and its flights are flown
+again by ``--resume``.  Rows whose flight raised an error carry the message in
+``error``; ``--resume`` flies those again too, and readers keep, for each
+(draw, controller), the last good row.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+import uuid
+from pathlib import Path
+
+MANIFEST = "campaign.json"
+RESULTS = "results"
+FORMAT = 1
+
+
+def _pa():
+    try:
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+    except ImportError:  # pragma: no cover - depends on the installed extras
+        raise RuntimeError("campaigns need pyarrow: pip install 'pmrac-mav[campaign]'") from None
+    return pa, pq
+
+
+def _fsync_dir(path: Path) -> None:
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def write_manifest(out: Path, spec) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    (out / RESULTS).mkdir(exist_ok=True)
+    data = {"format": FORMAT, "name": spec.name, "spec_path": str(spec.file) if spec.file else None,
+            "identity": spec.identity, "controllers": list(spec.controllers), "draws_total": spec.n_draws,
+            "seed": spec.seed, "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            "spec_text": spec.text}
+    tmp = out / f".{MANIFEST}.{uuid.uuid4().hex[:8]}"
+    tmp.write_text(json.dumps(data, indent=1), encoding="utf-8")
+    os.replace(tmp, out / MANIFEST)
+    _fsync_dir(out)
+
+
+def read_manifest(out: Path) -> dict | None:
+    p = Path(out) / MANIFEST
+    if not p.is_file():
+        return None
+    try:
+        m = json.loads(p.read_text(encoding="utf-8"))
+        if not isinstance(m, dict) or m.get("format") != FORMAT or "identity" not in m:
+            raise ValueError("unknown format")
+        return m
+    except (ValueError, OSError, UnicodeDecodeError) as exc:
+        raise ValueError(f"{p}: not a campaign manifest ({exc})") from None
+
+
+def write_chunk(out: Path, rows: list[dict]) -> Path:
+    """Write one chunk's rows atomically; returns the file."""
+    pa, pq = _pa()
+    res = Path(out) / RESULTS
+    first = min(r["draw"] for r in rows)
+    tag = uuid.uuid4().hex[:8]
+    final = res / f"chunk-{first:09d}-{tag}.parquet"
+    tmp = res / f".tmp-{tag}.parquet"
+    table = rows_table(rows)
+    with open(tmp, "wb") as fh:
+        pq.write_table(table, fh, compression="zstd")
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, final)
+    _fsync_dir(res)
+    return final
+
+
+_STRING = ("campaign", "identity", "controller", "vehicle", "scenario", "crash_reason", "error", "worker")
+_INT = ("draw", "cell", "fault_rotor", "seed", "allocation_fallbacks", "rejected_inputs")
+_BOOL = ("crashed", "success")
+_LIST = ("pos_err_peak_ned_m", "lambda_true_final", "lambda_hat_final", "theta_d_pos_hat_final_n",
+         "lambda_err_max_after_5s")
+_JSON = ("step_response",)
+
+
+def _column_type(pa, values, key=""):
+    """Fixed types for the known columns (so every file has the same schema), inferred for others."""
+    for keys, tp in ((_STRING, pa.string()), (_INT, pa.int64()), (_BOOL, pa.bool_()),
+                     (_LIST, pa.list_(pa.float64())), (_JSON, None)):
+        if key in keys:
+            return tp
+    kinds = {type(v) for v in values if v is not None}
+    if not kinds:
+        return pa.null()
+    if kinds <= {bool}:
+        return pa.bool_()
+    if kinds <= {int}:
+        return pa.int64()
+    if kinds <= {int, float}:
+        return pa.float64()
+    if kinds <= {str}:
+        return pa.string()
+    if kinds <= {list, tuple}:
+        return pa.list_(pa.float64())
+    return None  # dicts and mixtures: stored as JSON text
+
+
+def rows_table(rows: list[dict]):
+    """A pyarrow table from flight rows (lists → list<double>, dicts → JSON text)."""
+    pa, _ = _pa()
+    keys: list[str] = []
+    for r in rows:
+        for k in r:
+            if k not in keys:
+                keys.append(k)
+    cols = {}
+    for k in keys:
+        vals = [r.get(k) for r in rows]
+        tp = _column_type(pa, vals, k)
+        if tp is None:
+            cols[k] = pa.array([None if v is None else json.dumps(v) for v in vals], type=pa.string())
+        elif tp == pa.list_(pa.float64()):
+            cols[k] = pa.array([None if v is None else [float(x) for x in v] for v in vals], type=tp)
+        else:
+            cols[k] = pa.array(vals, type=tp)
+    return pa.table(cols)
+
+
+def clean_temporaries(out: Path) -> int:
+    """Delete half-written files of an interrupted run; returns how many."""
+    n = 0
+    res = Path(out) / RESULTS
+    if res.is_dir():
+        for p in res.glob(".tmp-*"):
+            try:
+                p.unlink()
+                n += 1
+            except OSError:
+                pass
+    return n
+
+
+def result_files(out: Path) -> list[Path]:
+    res = Path(out) / RESULTS
+    return sorted(p for p in res.glob("*.parquet") if not p.name.startswith(".")) if res.is_dir() else []
+
+
+def _read_file(pq, f: Path, columns=None):
+    try:
+        return pq.read_table(f, columns=columns)
+    except Exception as exc:  # pyarrow raises ArrowInvalid/OSError/… for damaged files
+        bad = f.with_name(f.name + ".corrupt")
+        try:
+            os.replace(f, bad)
+        except OSError:
+            pass
+        print(f"pmrac-mav: warning: {f}: unreadable ({type(exc).__name__}: {str(exc)[:120]}); "
+              f"set aside as {bad.name}, its flights will be flown again", file=sys.stderr)
+        return None
+
+
+def done_flights(out: Path) -> set[tuple[int, str]]:
+    """(draw, controller) pairs that have a good row on disk."""
+    pa, pq = _pa()
+    done: set[tuple[int, str]] = set()
+    for f in result_files(out):
+        t = _read_file(pq, f)
+        if t is None:
+            continue
+        d = t.column("draw").to_pylist()
+        c = t.column("controller").to_pylist()
+        e = t.column("error").to_pylist() if "error" in t.column_names else [None] * len(d)
+        done.update((int(a), b) for a, b, err in zip(d, c, e) if err is None)
+    return done
+
+
+def read_results(out: Path):
+    """All rows as one pyarrow table, one row per (draw, controller): the last good one."""
+    pa, pq = _pa()
+    tables = [t for t in (_read_file(pq, f) for f in result_files(out)) if t is not None and t.num_rows]
+    if not tables:
+        return None
+    table = pa.concat_tables(tables, promote_options="permissive")
+    draws = table.column("draw").to_pylist()
+    ctrls = table.column("controller").to_pylist()
+    errs = table.column("error").to_pylist() if "error" in table.column_names else [None] * len(draws)
+    keep: dict[tuple[int, str], int] = {}
+    for i, (d, c, e) in enumerate(zip(draws, ctrls, errs)):
+        k = (d, c)
+        if k not in keep or e is None or errs[keep[k]] is not None:
+            keep[k] = i   # the last good row wins; an error row only replaces an error row
+    idx = sorted(keep.values(), key=lambda i: (draws[i], ctrls[i]))
+    return table.take(pa.array(idx, type=pa.int64()))
