@@ -100,12 +100,13 @@ def cmd_run(a) -> int:
         raise _usage_error(f"campaign: --scheduler {a.scheduler!r}: expected tcp://HOST:PORT")
     out = Path(a.out) if a.out else Path("runs") / spec.name
     try:
-        todo, before = ex.prepare_out(spec, out, a.resume)
-    except FileExistsError as exc:
+        ex.check_out(spec, out, a.resume)
+    except (FileExistsError, ValueError) as exc:
         raise _usage_error(str(exc)) from None
-    if not todo:
-        print(f"{out}: all {spec.n_flights} flights already done; report: pmrac-mav campaign report {out}")
-        return EXIT_OK
+    if a.resume and ex.store.read_manifest(out) is not None:
+        if not ex.missing_flights(spec, ex.store.done_flights(out)):
+            print(f"{out}: all {spec.n_flights} flights already done; report: pmrac-mav campaign report {out}")
+            return EXIT_OK
     if a.scheduler:
         _need_extras("distributed")
         try:
@@ -115,6 +116,11 @@ def cmd_run(a) -> int:
             return EXIT_FAIL
     else:
         backend = ex.LocalBackend(spec, a.workers or ex.default_workers())
+    try:
+        todo, before = ex.prepare_out(spec, out, a.resume)
+    except (FileExistsError, ValueError, OSError) as exc:
+        backend.close(cancel=True)
+        raise _usage_error(str(exc)) from None
     print(f"campaign {spec.name}: {spec.n_draws} draws x {len(spec.controllers)} controllers = "
           f"{spec.n_flights} flights, {len(todo)} to fly ({before} already in {out}); {backend.description} "
           f"(ready in {backend.startup_s:.1f} s)",
@@ -130,7 +136,8 @@ def cmd_run(a) -> int:
         from concurrent.futures.process import BrokenProcessPool
 
         kind = "a worker process died" if isinstance(exc, BrokenProcessPool) else type(exc).__name__
-        print(f"pmrac-mav: error: {kind}: {str(exc)[:200]}; the finished flights are saved in {out}, "
+        msg = " ".join(str(exc).split())[:200]
+        print(f"pmrac-mav: error: {kind}: {msg}; the finished flights are saved in {out}, "
               f"finish with --resume", file=sys.stderr)
         return EXIT_FAIL
     backend.close()

@@ -30,7 +30,7 @@ from .spec import CampaignSpec, draw, flight_scenario
 from . import store
 
 CHUNK_TARGET_S = 2.0          # compute per chunk
-CHUNKS_PER_WORKER_MIN = 4     # at least this many chunks per worker (load balance at the end)
+CHUNKS_PER_WORKER_MIN = 8     # at least this many chunks per worker (load balance at the end)
 STEPS_PER_S_ESTIMATE = 8.0e5  # physics steps per second of one flight, for sizing chunks only
 IN_FLIGHT_PER_WORKER = 2      # chunks queued per worker (hides the round trip)
 READY_TIMEOUT_S = 900.0       # a worker's first start may compile the kernels (slow on a loaded machine)
@@ -208,7 +208,7 @@ class DaskBackend:
         logging.getLogger("distributed").setLevel(logging.ERROR)
         t0 = time.perf_counter()
         try:
-            self.client = Client(address, timeout=timeout_s, set_as_default=False)
+            self.client = Client(address, timeout=timeout_s)
         except (OSError, TimeoutError) as exc:
             raise SchedulerUnreachable(f"cannot reach the Dask scheduler at {address} "
                                        f"within {timeout_s:g} s ({type(exc).__name__})") from None
@@ -327,8 +327,8 @@ def default_workers() -> int:
         return max(1, os.cpu_count() or 1)
 
 
-def prepare_out(spec: CampaignSpec, out: Path, resume: bool) -> tuple[list, int]:
-    """Check/create the directory; returns (flights to do, flights already done)."""
+def check_out(spec: CampaignSpec, out: Path, resume: bool) -> dict | None:
+    """Raise FileExistsError if ``out`` cannot take this campaign; returns its manifest (None if new)."""
     m = store.read_manifest(out)
     if m is not None:
         if not resume:
@@ -339,6 +339,12 @@ def prepare_out(spec: CampaignSpec, out: Path, resume: bool) -> tuple[list, int]
                                   f"{spec.identity}): the base scenario, seed, parameters or files differ")
     elif out.exists() and any(out.iterdir()) and not (out / store.RESULTS).is_dir():
         raise FileExistsError(f"{out} exists and is not a campaign directory")
+    return m
+
+
+def prepare_out(spec: CampaignSpec, out: Path, resume: bool) -> tuple[list, int]:
+    """Check/create the directory; returns (flights to do, flights already done)."""
+    m = check_out(spec, out, resume)
     store.write_manifest(out, spec)   # rewritten: the controllers or draws may have grown
     store.clean_temporaries(out)
     done = store.done_flights(out) if m is not None else set()

@@ -63,19 +63,29 @@ def load(out: Path):
     return m, t, cols
 
 
-def _bins(x: np.ndarray):
-    """Bin edges for a heat-map axis: the grid values when there are few, else HEAT_BINS equal bins."""
+def _bins(x: np.ndarray, categorical: bool):
+    """Bin edges and labels of a heat-map axis: one per value of a grid/choice parameter, else equal bins."""
     v = np.unique(x[np.isfinite(x)])
     if len(v) == 0:
-        return np.array([0.0, 1.0]), ["-"]
-    if len(v) <= 12:
-        mids = (v[1:] + v[:-1]) / 2 if len(v) > 1 else np.array([])
-        edges = np.concatenate([[v[0] - 0.5 * (v[1] - v[0]) if len(v) > 1 else v[0] - 0.5], mids,
-                                [v[-1] + 0.5 * (v[-1] - v[-2]) if len(v) > 1 else v[0] + 0.5]])
-        return edges, [f"{x:g}" for x in v]
+        return np.array([-np.inf, np.inf]), ["-"]
+    if categorical or len(v) == 1:
+        mids = (v[1:] + v[:-1]) / 2
+        return np.concatenate([[-np.inf], mids, [np.inf]]), [f"{x:g}" for x in v]
     edges = np.linspace(v[0], v[-1], HEAT_BINS + 1)
-    edges[-1] += 1e-12
-    return edges, [f"{edges[i]:.2f}-{edges[i + 1]:.2f}" for i in range(HEAT_BINS)]
+    labels = [f"{edges[i]:.3g}–{edges[i + 1]:.3g}" for i in range(HEAT_BINS)]
+    edges[0], edges[-1] = -np.inf, np.inf
+    return edges, labels
+
+
+def _categorical(manifest, name: str) -> bool:
+    """True if the spec draws parameter ``name`` from a grid or a list of choices (or fixes it)."""
+    import tomllib
+
+    try:
+        p = tomllib.loads(manifest.get("spec_text") or "").get("params", {}).get(name)
+    except (tomllib.TOMLDecodeError, AttributeError):
+        return False
+    return not isinstance(p, dict) or p.get("dist") in ("grid", "choice")
 
 
 def summarise(cols, controllers):
@@ -125,18 +135,20 @@ def summarise(cols, controllers):
     return per, ratios
 
 
-def _figures(cols, controllers, ratios, figdir: Path, max_peak: float) -> list[Path]:
+def _figures(cols, controllers, ratios, figdir: Path, max_peak: float, manifest: dict) -> list[Path]:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    import matplotlib.ticker  # noqa: F401  (matplotlib.ticker below)
 
     figdir.mkdir(parents=True, exist_ok=True)
     files = []
     ok = np.array([e is None for e in cols["error"]])
 
     # 1. success rate over efficiency x wind speed
-    ex, ey = _bins(cols["efficiency"][ok]), _bins(cols["wind_speed_m_s"][ok])
+    ex = _bins(cols["efficiency"][ok], _categorical(manifest, "efficiency"))
+    ey = _bins(cols["wind_speed_m_s"][ok], _categorical(manifest, "wind_speed_m_s"))
     fig, axes = plt.subplots(1, len(controllers), figsize=(4.2 * len(controllers) + 0.8, 3.9), squeeze=False,
                              constrained_layout=True)
     im = None
@@ -144,8 +156,8 @@ def _figures(cols, controllers, ratios, figdir: Path, max_peak: float) -> list[P
         m = (cols["controller"] == c) & ok
         e, w = cols["efficiency"][m], cols["wind_speed_m_s"][m]
         s = np.array([bool(v) for v in cols["success"][m]], dtype=float)
-        ie = np.clip(np.digitize(np.nan_to_num(e, nan=ex[0][0]), ex[0]) - 1, 0, len(ex[1]) - 1)
-        iw = np.clip(np.digitize(np.nan_to_num(w, nan=ey[0][0]), ey[0]) - 1, 0, len(ey[1]) - 1)
+        ie = np.clip(np.digitize(np.nan_to_num(e, nan=1.0), ex[0]) - 1, 0, len(ex[1]) - 1)
+        iw = np.clip(np.digitize(np.nan_to_num(w, nan=0.0), ey[0]) - 1, 0, len(ey[1]) - 1)
         rate = np.full((len(ey[1]), len(ex[1])), np.nan)
         count = np.zeros_like(rate, dtype=int)
         for a, b, v in zip(iw, ie, s):
@@ -201,6 +213,8 @@ def _figures(cols, controllers, ratios, figdir: Path, max_peak: float) -> list[P
                 sc = ax.scatter(r["_eff"], r["_peak"], c=r["_wind"], s=9, cmap="viridis", alpha=0.8)
             ax.axhline(1.0, color="k", lw=0.8)
             ax.set_yscale("log")
+            ax.yaxis.set_major_formatter(matplotlib.ticker.FormatStrFormatter("%g"))
+            ax.yaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
             ax.set_xlabel("efficiency after the fault")
             ax.set_ylabel(f"peak error ratio {c} / baseline")
             ax.set_title(f"{c}: median ratio {_f(r['peak_ratio_median'])}")
@@ -227,7 +241,7 @@ def write_report(out: Path, worst: int = 5) -> tuple[str, list[Path]]:
     per, ratios = summarise(cols, controllers)
     spec_path = m.get("spec_path") or "SPEC.toml"
     max_peak, metric = _success_of(m)
-    figs = _figures(cols, controllers, ratios, out / "figures", max_peak)
+    figs = _figures(cols, controllers, ratios, out / "figures", max_peak, m)
     n_expected = m["draws_total"] * len(m["controllers"])
     L = [f"# Campaign `{m['name']}`", ""]
     L.append(f"Spec `{spec_path}` (identity `{m['identity']}`, seed {m['seed']}): {m['draws_total']} draws × "

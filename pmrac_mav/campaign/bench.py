@@ -1,0 +1,176 @@
+"""``pmrac-mav campaign --bench``: what the campaign machinery costs on this machine.
+
+All figures are measured here, now, on the same flights (the first ``draws``
+draws of the spec, every controller):
+
+- **serial**: the flights one after another in this process, no pool, no
+  files — the reference compute time ``T1``;
+- **per-flight overhead**: per flight, the time outside the runner's timed
+  closed loop (drawing the parameters, building the scenario, plant and
+  controller, metrics, the row): ``flight_s - wall_s``; median and p95;
+- **local, 2 workers**: the whole campaign path (chunks, a process pool of 2,
+  one Parquet file per chunk) — ``T2``; parallel efficiency ``T1 / (2 T2)``;
+- **Dask, 2 workers**: the same through a real scheduler and 2 worker
+  processes started on 127.0.0.1 — efficiency ``T1 / (2 T_dask)``;
+- **scheduling share**: 1 - (compute time reported by the workers) /
+  (workers x wall time) of each parallel run;
+- the time the whole spec would take at the measured 2-worker rate
+  (``projected``), and with ``--full`` the measured time of the whole spec.
+
+Worker start-up (spawning, loading the compiled kernels) is excluded from the
+parallel timings and reported apart.  The load average is recorded: on a
+shared machine the parallel figures drop when other processes use the cores.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import platform
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from . import execute as ex
+
+TARGETS = {"local_efficiency": (0.90, ">="), "dask_efficiency": (0.80, ">="),
+           "overhead_median_ms": (10.0, "<="), "scheduling_share_local": (0.05, "<="),
+           "scheduling_share_dask": (0.05, "<="), "full_spec_s": (300.0, "<="),
+           "projected_full_s": (300.0, "<=")}
+
+
+def bundled_spec() -> Path:
+    return Path(__file__).resolve().parent.parent / "data" / "campaigns" / "thesis_envelope.toml"
+
+
+def _load():
+    try:
+        return os.getloadavg()
+    except OSError:  # pragma: no cover
+        return (float("nan"),) * 3
+
+
+def _parallel(spec, backend, todo, label):
+    with tempfile.TemporaryDirectory(prefix=f"pmrac-bench-{label}-") as d:
+        out = Path(d)
+        ex.store.write_manifest(out, spec)
+        st = ex.run(spec, out, backend, todo, quiet=True)
+        n_rows = len(ex.store.done_flights(out))
+    if n_rows != len(todo):
+        raise RuntimeError(f"{label}: {n_rows} rows on disk for {len(todo)} flights")
+    return st
+
+
+def run_bench(spec_path=None, draws: int = 40, dask: bool = True, full: bool = False, workers: int = 2) -> dict:
+    from .spec import load_spec
+
+    full_spec = load_spec(spec_path or bundled_spec())
+    spec = dataclasses.replace(full_spec, draws=max(1, min(draws, full_spec.draws)))
+    todo = ex.missing_flights(spec, set())
+    res: dict = {"machine": {"cpus": ex.default_workers(), "python": platform.python_version(),
+                             "loadavg_start": _load()},
+                 "spec": str(full_spec.file), "flights": len(todo), "flight_s_simulated": spec.duration_s}
+
+    # serial reference
+    t = time.perf_counter()
+    ex.prepare_worker(spec)
+    res["warmup_s"] = time.perf_counter() - t
+    t = time.perf_counter()
+    rows, _, _ = ex.run_chunk(spec, todo)
+    t1 = time.perf_counter() - t
+    over = np.array([r["overhead_s"] for r in rows if r.get("error") is None]) * 1e3
+    res["serial"] = {"wall_s": t1, "flights_per_s": len(todo) / t1,
+                     "loop_s_median": float(np.median([r["wall_s"] for r in rows if r.get("wall_s")]))}
+    res["overhead_ms"] = {"median": float(np.median(over)), "p95": float(np.percentile(over, 95)),
+                          "max": float(over.max())}
+
+    # local pool
+    backend = ex.LocalBackend(spec, workers)
+    try:
+        st = _parallel(spec, backend, todo, "local")
+    finally:
+        backend.close()
+    res["local"] = {"workers": workers, "startup_s": backend.startup_s, "wall_s": st.wall_s,
+                    "chunks": st.chunks, "flights_per_s": len(todo) / st.wall_s,
+                    "efficiency": t1 / (workers * st.wall_s), "scheduling_share": st.scheduling_share}
+
+    if dask:
+        try:
+            from .cluster import local_cluster
+
+            with local_cluster(workers) as (addr, _pids):
+                b = ex.DaskBackend(spec, addr, timeout_s=60.0)
+                try:
+                    st = _parallel(spec, b, todo, "dask")
+                finally:
+                    b.close()
+            res["dask"] = {"workers": workers, "startup_s": b.startup_s, "wall_s": st.wall_s, "chunks": st.chunks,
+                           "flights_per_s": len(todo) / st.wall_s, "efficiency": t1 / (workers * st.wall_s),
+                           "scheduling_share": st.scheduling_share}
+        except ImportError:
+            res["dask"] = {"skipped": "distributed is not installed (pip install 'pmrac-mav[campaign]')"}
+
+    res["full_spec_flights"] = full_spec.n_flights
+    res["projected_full_s"] = full_spec.n_flights / res["local"]["flights_per_s"]
+    if full:
+        backend = ex.LocalBackend(full_spec, workers)
+        try:
+            st = _parallel(full_spec, backend, ex.missing_flights(full_spec, set()), "full")
+        finally:
+            backend.close()
+        res["full"] = {"wall_s": st.wall_s, "startup_s": backend.startup_s,
+                       "flights_per_s": full_spec.n_flights / st.wall_s, "scheduling_share": st.scheduling_share}
+    res["machine"]["loadavg_end"] = _load()
+    res["targets"] = _targets(res)
+    return res
+
+
+def _targets(res: dict) -> dict:
+    vals = {"local_efficiency": res["local"]["efficiency"], "overhead_median_ms": res["overhead_ms"]["median"],
+            "scheduling_share_local": res["local"]["scheduling_share"], "projected_full_s": res["projected_full_s"]}
+    d = res.get("dask") or {}
+    if "efficiency" in d:
+        vals["dask_efficiency"] = d["efficiency"]
+        vals["scheduling_share_dask"] = d["scheduling_share"]
+    if "full" in res:
+        vals["full_spec_s"] = res["full"]["wall_s"]
+    out = {}
+    for k, v in vals.items():
+        bar, op = TARGETS[k]
+        out[k] = {"value": v, "target": f"{op} {bar:g}", "met": bool(v <= bar if op == "<=" else v >= bar)}
+    return out
+
+
+def format_bench(res: dict) -> str:
+    m = res["machine"]
+    la = " / ".join(f"{x:.2f}" for x in m["loadavg_start"])
+    le = " / ".join(f"{x:.2f}" for x in m["loadavg_end"])
+    s, lo = res["serial"], res["local"]
+    L = [f"machine: {m['cpus']} CPUs, Python {m['python']}; load average (1/5/15 min) {la} at start, {le} at end",
+         f"flights: {res['flights']} ({res['flight_s_simulated']:g} s each) from {res['spec']}", "",
+         f"serial, in this process:      {s['wall_s']:7.2f} s  {s['flights_per_s']:6.2f} flights/s  "
+         f"(closed loop median {1e3 * s['loop_s_median']:.1f} ms/flight)",
+         f"per-flight overhead outside the compiled loop: median {res['overhead_ms']['median']:.2f} ms, "
+         f"p95 {res['overhead_ms']['p95']:.2f} ms, max {res['overhead_ms']['max']:.2f} ms",
+         f"local pool, {lo['workers']} workers:        {lo['wall_s']:7.2f} s  {lo['flights_per_s']:6.2f} flights/s  "
+         f"efficiency {100 * lo['efficiency']:.1f} %  scheduling {100 * lo['scheduling_share']:.1f} %  "
+         f"({lo['chunks']} chunks; start-up {lo['startup_s']:.1f} s, excluded)"]
+    d = res.get("dask") or {}
+    if "efficiency" in d:
+        L.append(f"Dask, {d['workers']} workers (loopback):  {d['wall_s']:7.2f} s  {d['flights_per_s']:6.2f} flights/s  "
+                 f"efficiency {100 * d['efficiency']:.1f} %  scheduling {100 * d['scheduling_share']:.1f} %  "
+                 f"({d['chunks']} chunks; cluster ready {d['startup_s']:.1f} s, excluded)")
+    elif d:
+        L.append(f"Dask: {d.get('skipped')}")
+    L.append(f"whole spec ({res['full_spec_flights']} flights) at the 2-worker rate: {res['projected_full_s']:.0f} s "
+             f"(projected)")
+    if "full" in res:
+        f = res["full"]
+        L.append(f"whole spec, measured: {f['wall_s']:.1f} s ({f['flights_per_s']:.1f} flights/s, "
+                 f"scheduling {100 * f['scheduling_share']:.1f} %; start-up {f['startup_s']:.1f} s)")
+    L += ["", "targets:"]
+    for k, t in res["targets"].items():
+        L.append(f"  {k:<26s} {t['value']:10.3f}  {t['target']:<8s} {'met' if t['met'] else 'MISSED'}")
+    return "\n".join(L)
