@@ -341,3 +341,21 @@ def test_unreachable_scheduler_is_one_line_exit_1(tmp_path, capsys):
     assert rc == 1 and len(err.splitlines()) == 1 and "cannot reach the Dask scheduler" in err
     assert not (tmp_path / "o").exists()                         # nothing written before connecting
     assert main(["campaign", str(p), "--out", str(tmp_path / "o2"), "--scheduler", "127.0.0.1"]) == 2
+
+
+@needs_arrow
+def test_growing_a_campaign_flies_only_the_new_flights(tmp_path, local_run, capsys):
+    from pmrac_mav.campaign.store import read_results
+
+    out = tmp_path / "out"
+    p = small_spec(tmp_path, name="grow", draws=2, duration=2.0, controllers=("baseline",))
+    assert main(["campaign", str(p), "--out", str(out), "--workers", "1", "--quiet"]) == 0
+    first = read_results(out).to_pylist()
+    p = small_spec(tmp_path, name="grow", draws=3, duration=2.0, controllers=("baseline", "unified"))
+    assert main(["campaign", str(p), "--out", str(out), "--workers", "1", "--quiet", "--resume"]) == 0
+    assert "4 to fly (2 already" in capsys.readouterr().err
+    rows = read_results(out).to_pylist()
+    assert len(rows) == 6 and [r for r in rows if r["controller"] == "baseline" and r["draw"] < 2] == first
+    p.write_text(p.read_text().replace("seed = 11", "seed = 12"))          # other draws: not the same campaign
+    assert main(["campaign", str(p), "--out", str(out), "--resume"]) == 2
+    assert "holds a different campaign" in capsys.readouterr().err
