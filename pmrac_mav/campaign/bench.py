@@ -15,7 +15,13 @@ draws of the spec, every controller):
 - **scheduling share**: 1 - (compute time reported by the workers) /
   (workers x wall time) of each parallel run;
 - the time the whole spec would take at the measured 2-worker rate
-  (``projected``), and with ``--full`` the measured time of the whole spec.
+  (``projected``), and with ``--full`` the measured time of the whole spec;
+- **CPU-time efficiency**: the CPU time of the serial run divided by the CPU
+  time that every process of the parallel run used (coordinator, workers, and
+  for Dask the scheduler; read from ``/proc``).  Other processes on the
+  machine do not change it, so on a loaded machine it shows what the campaign
+  machinery itself costs, where the wall-clock efficiency also shows how much
+  of the cores the campaign got.
 
 Worker start-up (spawning, loading the compiled kernels) is excluded from the
 parallel timings and reported apart.  The load average is recorded: on a
@@ -52,15 +58,28 @@ def _load():
         return (float("nan"),) * 3
 
 
-def _parallel(spec, backend, todo, label):
+def _cpu_s(pid: int) -> float:
+    """User + system CPU seconds of a live process (Linux /proc; NaN elsewhere)."""
+    try:
+        f = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return float("nan")
+
+
+def _parallel(spec, backend, todo, label, pids):
+    """Run ``todo`` on ``backend``; returns (stats, CPU seconds of the processes ``pids`` + this one)."""
     with tempfile.TemporaryDirectory(prefix=f"pmrac-bench-{label}-") as d:
         out = Path(d)
         ex.store.write_manifest(out, spec)
+        c0 = {p: _cpu_s(p) for p in pids}
+        p0 = time.process_time()
         st = ex.run(spec, out, backend, todo, quiet=True)
+        cpu = time.process_time() - p0 + sum(_cpu_s(p) - c for p, c in c0.items())
         n_rows = len(ex.store.done_flights(out))
     if n_rows != len(todo):
         raise RuntimeError(f"{label}: {n_rows} rows on disk for {len(todo)} flights")
-    return st
+    return st, cpu
 
 
 def run_bench(spec_path=None, draws: int = 40, dask: bool = True, full: bool = False, workers: int = 2) -> dict:
@@ -78,10 +97,12 @@ def run_bench(spec_path=None, draws: int = 40, dask: bool = True, full: bool = F
     ex.prepare_worker(spec)
     res["warmup_s"] = time.perf_counter() - t
     t = time.perf_counter()
+    c = time.process_time()
     rows, _, _ = ex.run_chunk(spec, todo)
     t1 = time.perf_counter() - t
+    cpu1 = time.process_time() - c
     over = np.array([r["overhead_s"] for r in rows if r.get("error") is None]) * 1e3
-    res["serial"] = {"wall_s": t1, "flights_per_s": len(todo) / t1,
+    res["serial"] = {"wall_s": t1, "cpu_s": cpu1, "flights_per_s": len(todo) / t1,
                      "loop_s_median": float(np.median([r["wall_s"] for r in rows if r.get("wall_s")]))}
     res["overhead_ms"] = {"median": float(np.median(over)), "p95": float(np.percentile(over, 95)),
                           "max": float(over.max())}
@@ -89,10 +110,11 @@ def run_bench(spec_path=None, draws: int = 40, dask: bool = True, full: bool = F
     # local pool
     backend = ex.LocalBackend(spec, workers)
     try:
-        st = _parallel(spec, backend, todo, "local")
+        st, cpu = _parallel(spec, backend, todo, "local", list(backend.pool._processes))
     finally:
         backend.close()
     res["local"] = {"workers": workers, "startup_s": backend.startup_s, "wall_s": st.wall_s,
+                    "cpu_s": cpu, "cpu_efficiency": cpu1 / cpu,
                     "chunks": st.chunks, "flights_per_s": len(todo) / st.wall_s,
                     "efficiency": t1 / (workers * st.wall_s), "scheduling_share": st.scheduling_share}
 
@@ -100,13 +122,14 @@ def run_bench(spec_path=None, draws: int = 40, dask: bool = True, full: bool = F
         try:
             from .cluster import local_cluster
 
-            with local_cluster(workers) as (addr, _pids):
+            with local_cluster(workers) as (addr, pids):
                 b = ex.DaskBackend(spec, addr, timeout_s=60.0)
                 try:
-                    st = _parallel(spec, b, todo, "dask")
+                    st, cpu = _parallel(spec, b, todo, "dask", pids)
                 finally:
                     b.close()
             res["dask"] = {"workers": workers, "startup_s": b.startup_s, "wall_s": st.wall_s, "chunks": st.chunks,
+                           "cpu_s": cpu, "cpu_efficiency": cpu1 / cpu,
                            "flights_per_s": len(todo) / st.wall_s, "efficiency": t1 / (workers * st.wall_s),
                            "scheduling_share": st.scheduling_share}
         except ImportError:
@@ -117,7 +140,7 @@ def run_bench(spec_path=None, draws: int = 40, dask: bool = True, full: bool = F
     if full:
         backend = ex.LocalBackend(full_spec, workers)
         try:
-            st = _parallel(full_spec, backend, ex.missing_flights(full_spec, set()), "full")
+            st, _ = _parallel(full_spec, backend, ex.missing_flights(full_spec, set()), "full", [])
         finally:
             backend.close()
         res["full"] = {"wall_s": st.wall_s, "startup_s": backend.startup_s,
@@ -156,12 +179,14 @@ def format_bench(res: dict) -> str:
          f"p95 {res['overhead_ms']['p95']:.2f} ms, max {res['overhead_ms']['max']:.2f} ms",
          f"local pool, {lo['workers']} workers:        {lo['wall_s']:7.2f} s  {lo['flights_per_s']:6.2f} flights/s  "
          f"efficiency {100 * lo['efficiency']:.1f} %  scheduling {100 * lo['scheduling_share']:.1f} %  "
-         f"({lo['chunks']} chunks; start-up {lo['startup_s']:.1f} s, excluded)"]
+         f"({lo['chunks']} chunks; start-up {lo['startup_s']:.1f} s, excluded); CPU-time efficiency "
+         f"{100 * lo['cpu_efficiency']:.1f} %"]
     d = res.get("dask") or {}
     if "efficiency" in d:
         L.append(f"Dask, {d['workers']} workers (loopback):  {d['wall_s']:7.2f} s  {d['flights_per_s']:6.2f} flights/s  "
                  f"efficiency {100 * d['efficiency']:.1f} %  scheduling {100 * d['scheduling_share']:.1f} %  "
-                 f"({d['chunks']} chunks; cluster ready {d['startup_s']:.1f} s, excluded)")
+                 f"({d['chunks']} chunks; cluster ready {d['startup_s']:.1f} s, excluded); CPU-time efficiency "
+                 f"{100 * d['cpu_efficiency']:.1f} %")
     elif d:
         L.append(f"Dask: {d.get('skipped')}")
     L.append(f"whole spec ({res['full_spec_flights']} flights) at the 2-worker rate: {res['projected_full_s']:.0f} s "

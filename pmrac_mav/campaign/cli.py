@@ -118,9 +118,12 @@ def cmd_run(a) -> int:
         backend = ex.LocalBackend(spec, a.workers or ex.default_workers())
     try:
         todo, before = ex.prepare_out(spec, out, a.resume)
-    except (FileExistsError, ValueError, OSError) as exc:
+    except (FileExistsError, ValueError) as exc:
         backend.close(cancel=True)
         raise _usage_error(str(exc)) from None
+    except OSError as exc:
+        backend.close(cancel=True)
+        raise _usage_error(f"cannot write the results to {out}: {exc.strerror or exc}") from None
     print(f"campaign {spec.name}: {spec.n_draws} draws x {len(spec.controllers)} controllers = "
           f"{spec.n_flights} flights, {len(todo)} to fly ({before} already in {out}); {backend.description} "
           f"(ready in {backend.startup_s:.1f} s)",

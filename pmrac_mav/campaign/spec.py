@@ -65,7 +65,7 @@ from ..config.vehicle import VehicleConfig, load_vehicle
 
 SEED_MAX = 2**31 - 1
 DISTS = ("uniform", "choice", "normal", "grid")
-MAX_DRAWS = 10_000_000
+MAX_DRAWS = 1_000_000
 MAX_GRID_CELLS = 1_000_000
 NORMAL_MIN_MASS = 1e-3   # truncated normal: the bounds must keep >= 0.1 % of the mass
 NORMAL_MAX_TRIES = 100_000
