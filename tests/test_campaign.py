@@ -297,15 +297,13 @@ def test_sigkill_mid_run_then_resume_flies_only_what_is_missing(tmp_path, local_
     done_before = {(r["draw"], r["controller"]) for r in read_results(out).to_pylist()}
     assert main(["campaign", str(spec_path), "--out", str(out), "--resume", "--workers", "1", "--quiet"]) == 0
     assert not (out / "results" / ".tmp-deadbeef.parquet").exists()
-    assert (out / "results" / "chunk-000000999-bad.parquet.corrupt").exists()
+    assert (out / "corrupt" / "chunk-000000999-bad.parquet").exists()
     for name, data in first.items():                             # the first run's files are kept as they were
         assert (out / "results" / name).read_bytes() == data
     import pyarrow.parquet as pq
 
-    seen = []
-    for f in result_files(out):
-        t = pq.read_table(f, columns=["draw", "controller"])
-        seen += list(zip(t.column("draw").to_pylist(), t.column("controller").to_pylist()))
+    t = pq.read_table(out / "results", columns=["draw", "controller"])    # the directory is one dataset
+    seen = list(zip(t.column("draw").to_pylist(), t.column("controller").to_pylist()))
     assert sorted(seen) == [(n, "baseline") for n in range(80)]  # every flight once: none lost, none twice
     assert done_before < set(seen)
 

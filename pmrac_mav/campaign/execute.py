@@ -134,11 +134,17 @@ def plan_chunks(spec: CampaignSpec, todo: list[tuple[int, str]], workers: int,
     if not todo:
         return []
     size = chunk_flights or spec.chunk_flights
-    if not size:
-        est = spec.duration_s * spec.base.physics_rate_hz / STEPS_PER_S_ESTIMATE
-        size = max(1, math.ceil(CHUNK_TARGET_S / max(est, 1e-6)))
-        size = min(size, max(1, math.ceil(len(todo) / (CHUNKS_PER_WORKER_MIN * max(1, workers)))))
-    return [todo[i:i + size] for i in range(0, len(todo), size)]
+    if size:
+        return [todo[i:i + size] for i in range(0, len(todo), size)]
+    workers = max(1, workers)
+    est = spec.duration_s * spec.base.physics_rate_hz / STEPS_PER_S_ESTIMATE
+    size = max(1, math.ceil(CHUNK_TARGET_S / max(est, 1e-6)))
+    size = min(size, max(1, math.ceil(len(todo) / (CHUNKS_PER_WORKER_MIN * workers))))
+    # a whole number of chunks per worker, of nearly equal sizes: no worker is left with one more at the end
+    n = math.ceil(len(todo) / size)
+    n = min(len(todo), math.ceil(n / workers) * workers)
+    bounds = [round(i * len(todo) / n) for i in range(n + 1)]
+    return [todo[bounds[i]:bounds[i + 1]] for i in range(n)]
 
 
 def missing_flights(spec: CampaignSpec, done: set) -> list[tuple[int, str]]:

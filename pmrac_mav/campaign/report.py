@@ -266,11 +266,13 @@ def write_report(out: Path, worst: int = 5) -> tuple[str, list[Path]]:
                      f"| {_f(r['peak_ratio_best'])} | {_f(r['peak_ratio_worst'])} | {_pct(r['better_share'])} "
                      f"| {_f(r['rms_ratio_median'])} | {_f(r['rms_ratio_p95'])} |")
     errs = [(int(d), c, e) for d, c, e in zip(cols["draw"], cols["controller"], cols["error"]) if e is not None]
-    L += ["", f"## Worst draws (largest peak error, {worst} per controller)", ""]
+    L += ["", f"## Worst draws (largest peak error, then RMS; {worst} per controller)", ""]
     ok = np.array([e is None for e in cols["error"]])
     for c in controllers:
         idx = np.nonzero((cols["controller"] == c) & ok)[0]
-        idx = idx[np.argsort(-np.nan_to_num(cols["pos_err_peak_m"][idx], nan=-1.0))][:worst]
+        peak = np.nan_to_num(cols["pos_err_peak_m"][idx], nan=-1.0)
+        rms = np.nan_to_num(cols["pos_err_rms_m"][idx], nan=-1.0)
+        idx = idx[np.lexsort((-rms, -peak))][:worst]     # by peak, then (crashes all end near 5 m) by RMS
         L += [f"### {c}", "", "| draw | peak (m) | RMS (m) | crashed | rotor | efficiency | fault t (s) "
               "| wind (m/s) | from (deg) | wind t (s) | re-fly |", "|---:|---:|---:|---|---:|---:|---:|---:|---:|---:|---|"]
         for i in idx:

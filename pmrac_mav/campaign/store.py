@@ -4,14 +4,16 @@ Layout of a campaign directory::
 
     DIR/campaign.json          what was flown: spec path, spec text, identity hash, controllers
     DIR/results/*.parquet      one file per finished chunk of flights, one row per flight
+    DIR/corrupt/               files found unreadable (kept for inspection, not read)
 
 A chunk's file is written under a hidden temporary name, flushed to disk
 (``fsync``) and renamed into place (atomic on POSIX), so at any instant the
 dataset holds only complete files: a kill loses at most the flights still in
 flight, and a half-written temporary file is never read (it is deleted on the
 next run).  A file that cannot be read anyway (damaged by something else) is
-set aside as ``*.parquet.corrupt`` with a warning and its flights are flown
-again by ``--resume``.  Rows whose flight raised an error carry the message in
+moved to ``DIR/corrupt/`` with a warning and its flights are flown again by
+``--resume``; ``DIR/results`` stays a clean dataset for
+``pyarrow.parquet.read_table``.  Rows whose flight raised an error carry the message in
 ``error``; ``--resume`` flies those again too, and readers keep, for each
 (draw, controller), the last good row.
 """
@@ -27,6 +29,7 @@ from pathlib import Path
 
 MANIFEST = "campaign.json"
 RESULTS = "results"
+CORRUPT = "corrupt"
 FORMAT = 1
 
 
@@ -170,13 +173,15 @@ def _read_file(pq, f: Path, columns=None):
     try:
         return pq.read_table(f, columns=columns)
     except Exception as exc:  # pyarrow raises ArrowInvalid/OSError/… for damaged files
-        bad = f.with_name(f.name + ".corrupt")
+        bad = f.parent.parent / CORRUPT / f.name
         try:
+            bad.parent.mkdir(exist_ok=True)
             os.replace(f, bad)
         except OSError:
             pass
-        print(f"pmrac-mav: warning: {f}: unreadable ({type(exc).__name__}: {str(exc)[:120]}); "
-              f"set aside as {bad.name}, its flights will be flown again", file=sys.stderr)
+        msg = " ".join(str(exc).split())[:120]
+        print(f"pmrac-mav: warning: {f}: unreadable ({type(exc).__name__}: {msg}); moved to "
+              f"{bad}, its flights will be flown again", file=sys.stderr)
         return None
 
 
