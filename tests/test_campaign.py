@@ -128,12 +128,16 @@ def test_flight_scenario_events():
     from pmrac_mav.campaign.spec import flight_scenario
 
     s = _spec(params={"fault_rotor": 0, "efficiency": 0.7, "fault_time_s": 30.0, "wind_speed_m_s": 2.0,
-                      "wind_from_deg": 270.0, "wind_time_s": 5.0, "payload_kg": 0.2, "payload_time_s": 40.0})
+                      "wind_from_deg": 270.0, "wind_time_s": 5.0, "payload_kg": 0.2, "payload_time_s": 40.0,
+                      "vehicle": {"dist": "choice", "values": ["configs/vehicles/px4_sih_quadx.toml"]}})
     sc = flight_scenario(s, draw(s, 0))
     kinds = [(e.type, e.t_s) for e in sc.events]
     assert kinds == [("wind", 5.0)] + [("rotor", 30.0)] * 4 + [("payload", 40.0)]
     assert sc.events[0].mean_ned.tolist() == [0.0, 2.0, 0.0]
     assert sc.seed == draw(s, 0)["seed"] and sc.duration_s == 60.0
+    assert sc.vehicle_path == (ROOT / "configs" / "vehicles" / "px4_sih_quadx.toml").resolve()
+    with pytest.raises(ConfigError, match=r"params.vehicle.values\[0\]: no such file"):
+        _spec(params={"vehicle": {"dist": "choice", "values": ["nope.toml"]}})
 
 
 def test_bundled_specs_load():
@@ -156,7 +160,8 @@ def local_run(tmp_path_factory):
     from pmrac_mav.campaign.execute import prepare_worker
 
     tmp = tmp_path_factory.mktemp("camp")
-    spec_path = small_spec(tmp)
+    spec_path = small_spec(tmp, extra='wind_turbulence_m_s = { dist = "uniform", lo = 0.0, hi = 0.5 }\n'
+                                      'payload_kg = { dist = "choice", values = [0.0, 0.1] }\npayload_time_s = 2.5')
     prepare_worker(load_spec(spec_path))      # compile/load the kernels once for the worker processes
     out = tmp / "out"
     rc = main(["campaign", str(spec_path), "--out", str(out), "--workers", "2", "--chunk", "3"])
@@ -181,6 +186,7 @@ def test_local_run_writes_one_row_per_flight_with_metrics_and_parameters(local_r
         assert key in t.column_names, key
     assert len({r["worker"] for r in rows}) == 2                     # both workers flew
     spec = load_spec(spec_path)
+    assert {r["payload_kg"] for r in rows} == {0.0, 0.1}
     for r in rows:
         d = draw(spec, r["draw"])
         assert r["efficiency"] == d["efficiency"] and r["seed"] == d["seed"]
@@ -203,7 +209,10 @@ def test_fly_one_draw_reproduces_its_row_and_scenario_file(local_run, tmp_path, 
     j = json.loads(capsys.readouterr().out)
     for k in ("pos_err_peak_m", "pos_err_rms_m", "lambda_hat_final", "crashed"):
         assert j[k] == row[k], k
-    res = simulate(load_scenario(scen), "hierarchical")
+    sc = load_scenario(scen)
+    assert {e.type for e in sc.events} >= {"wind", "rotor"}
+    assert any(e.type == "wind" and e.turbulence_m_s == row["wind_turbulence_m_s"] > 0 for e in sc.events)
+    res = simulate(sc, "hierarchical")
     assert res.metrics["pos_err_peak_m"] == row["pos_err_peak_m"]
     assert main(["campaign", "fly", str(spec_path), "--draw", "6"]) == 2          # only draws 0..5 exist
 

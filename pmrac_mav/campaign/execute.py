@@ -34,6 +34,7 @@ CHUNKS_PER_WORKER_MIN = 8     # at least this many chunks per worker (load balan
 STEPS_PER_S_ESTIMATE = 8.0e5  # physics steps per second of one flight, for sizing chunks only
 IN_FLIGHT_PER_WORKER = 2      # chunks queued per worker (hides the round trip)
 READY_TIMEOUT_S = 900.0       # a worker's first start may compile the kernels (slow on a loaded machine)
+DRAIN_TIMEOUT_S = 60.0        # Ctrl-C: longest wait for the chunks in flight
 WARM_S = 0.01                 # flight length of the per-worker warm-up
 
 _READY: set[str] = set()      # identities of the specs this process is ready for
@@ -192,6 +193,14 @@ class LocalBackend:
     def result(fut):
         return fut.result()
 
+    def drain(self, pending, timeout_s):
+        """Cancel the chunks not started yet; the finished ones among the rest (waiting up to timeout_s)."""
+        from concurrent.futures import wait
+
+        live = [f for f in pending if not f.cancel()]
+        done, _ = wait(live, timeout=timeout_s)
+        return [f for f in done if not f.cancelled() and f.exception() is None]
+
     def close(self, cancel=False):
         self.pool.shutdown(wait=not cancel, cancel_futures=cancel)
 
@@ -243,6 +252,16 @@ class DaskBackend:
     @staticmethod
     def result(fut):
         return fut.result()
+
+    def drain(self, pending, timeout_s):
+        """The chunks in flight that finish within timeout_s (the scheduler cannot tell queued from running)."""
+        from distributed import wait
+
+        try:
+            wait(list(pending), timeout=timeout_s)
+        except TimeoutError:
+            pass
+        return [f for f in pending if f.status == "finished"]
 
     def close(self, cancel=False):
         try:
@@ -297,6 +316,20 @@ def run(spec: CampaignSpec, out: Path, backend, todo: list[tuple[int, str]], *, 
     t0 = time.perf_counter()
     pending = {}
     nxt = 0
+    def save(fut):
+        rows, compute_s, worker = backend.result(fut)
+        st.files.append(store.write_chunk(out, rows))
+        st.chunks += 1
+        st.compute_s += compute_s
+        st.worker_names.add(worker)
+        st.flights_done += len(rows)
+        st.errors += sum(1 for r in rows if r.get("error") is not None)
+        st.flight_loop_s += sum(r.get("wall_s") or 0.0 for r in rows)
+        if bar is not None:
+            bar.update(len(rows))
+            if st.errors:
+                bar.set_postfix(errors=st.errors, refresh=False)
+
     try:
         while nxt < len(chunks) or pending:
             while nxt < len(chunks) and len(pending) < window:
@@ -304,18 +337,21 @@ def run(spec: CampaignSpec, out: Path, backend, todo: list[tuple[int, str]], *, 
                 nxt += 1
             for fut in backend.wait(pending):
                 pending.pop(fut)
-                rows, compute_s, worker = backend.result(fut)
-                st.files.append(store.write_chunk(out, rows))
-                st.chunks += 1
-                st.compute_s += compute_s
-                st.worker_names.add(worker)
-                st.flights_done += len(rows)
-                st.errors += sum(1 for r in rows if r.get("error") is not None)
-                st.flight_loop_s += sum(r.get("wall_s") or 0.0 for r in rows)
-                if bar is not None:
-                    bar.update(len(rows))
-                    if st.errors:
-                        bar.set_postfix(errors=st.errors, refresh=False)
+                save(fut)
+    except KeyboardInterrupt:
+        # Ctrl-C: drop the queued chunks, keep the ones being flown (a second Ctrl-C drops them too)
+        try:
+            print(f"pmrac-mav: interrupted: saving the chunks in flight (at most {DRAIN_TIMEOUT_S:g} s; "
+                  f"Ctrl-C again to drop them)", file=sys.stderr)
+            for fut in backend.drain(pending, DRAIN_TIMEOUT_S):
+                try:
+                    save(fut)
+                except Exception:  # a chunk that failed while stopping is simply not saved
+                    pass
+        except KeyboardInterrupt:
+            pass
+        backend.close(cancel=True)
+        raise
     except BaseException:
         backend.close(cancel=True)
         raise
