@@ -88,8 +88,8 @@ def _spec(path):
 def cmd_run(a) -> int:
     from . import execute as ex
 
-    _need_extras("pyarrow")
     spec = _spec(a.spec)
+    _need_extras("pyarrow")
     if a.scheduler and a.workers is not None:
         raise _usage_error("campaign: give --workers or --scheduler, not both")
     if a.workers is not None and not 1 <= a.workers <= 4096:
