@@ -115,7 +115,11 @@ def cmd_run(a) -> int:
             print(f"pmrac-mav: error: {exc}", file=sys.stderr)
             return EXIT_FAIL
     else:
-        backend = ex.LocalBackend(spec, a.workers or ex.default_workers())
+        try:
+            backend = ex.LocalBackend(spec, a.workers or ex.default_workers())
+        except RuntimeError as exc:
+            print(f"pmrac-mav: error: {exc}", file=sys.stderr)
+            return EXIT_FAIL
     try:
         todo, before = ex.prepare_out(spec, out, a.resume)
     except (FileExistsError, ValueError) as exc:

@@ -23,7 +23,7 @@ import signal
 import socket
 import sys
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from .spec import CampaignSpec, draw, flight_scenario
@@ -59,19 +59,23 @@ def prepare_worker(spec: CampaignSpec) -> float:
     from ..sim.runner import simulate
 
     t0 = time.perf_counter()
-    sc = flight_scenario(spec, draw(spec, 0))
     for arch in spec.controllers:
-        simulate(sc, arch, spec.controller_config, duration_s=WARM_S)
+        try:
+            simulate(flight_scenario(spec, draw(spec, 0)), arch, spec.controller_config, duration_s=WARM_S)
+        except Exception:  # a draw that cannot be flown is reported in its own row, not here
+            pass
     _READY.add(spec.identity)
     return time.perf_counter() - t0
 
 
-def _pool_init(spec: CampaignSpec, barrier) -> None:
+def _pool_init(spec: CampaignSpec, ready) -> None:
     _die_with_parent()
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the coordinator handles Ctrl-C
-    prepare_worker(spec)
-    if barrier is not None:
-        barrier.wait(timeout=READY_TIMEOUT_S)
+    try:
+        prepare_worker(spec)
+    finally:
+        if ready is not None:
+            ready.put(os.getpid())
 
 
 def fly(spec: CampaignSpec, n: int, controller: str, values: dict | None = None) -> dict:
@@ -123,11 +127,6 @@ def run_chunk(spec: CampaignSpec, tasks: list[tuple[int, str]]) -> tuple[list[di
     return rows, time.perf_counter() - t0, worker
 
 
-def _ready_probe(spec: CampaignSpec) -> str:
-    prepare_worker(spec)
-    return f"{socket.gethostname()}:{os.getpid()}"
-
-
 # --------------------------------------------------------------------------- planning
 def plan_chunks(spec: CampaignSpec, todo: list[tuple[int, str]], workers: int,
                 chunk_flights: int | None = None) -> list[list[tuple[int, str]]]:
@@ -162,20 +161,29 @@ class LocalBackend:
 
         t0 = time.perf_counter()
         ctx = mp.get_context("spawn")
-        barrier = ctx.Barrier(workers + 1) if wait_ready else None
+        ready = ctx.Queue() if wait_ready else None
         self.workers = workers
         self.pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_pool_init,
-                                        initargs=(spec, barrier))
+                                        initargs=(spec, ready))
         self.spec = spec
         self.description = f"local pool, {workers} worker process{'es' if workers > 1 else ''}"
         if wait_ready:
             # start every worker now and wait until each has its kernels (excluded from timings)
+            import queue
+
             futs = [self.pool.submit(os.getpid) for _ in range(workers)]
-            try:
-                barrier.wait(timeout=READY_TIMEOUT_S)
-            except Exception:
-                self.pool.shutdown(wait=False, cancel_futures=True)
-                raise RuntimeError(f"the worker processes were not ready within {READY_TIMEOUT_S:g} s") from None
+            seen: set[int] = set()
+            t_end = time.monotonic() + READY_TIMEOUT_S
+            while len(seen) < workers:
+                try:
+                    seen.add(ready.get(timeout=0.5))
+                except queue.Empty:
+                    bad = [f for f in futs if f.done() and f.exception() is not None]
+                    if bad or time.monotonic() > t_end:
+                        self.pool.shutdown(wait=False, cancel_futures=True)
+                        why = f"{type(bad[0].exception()).__name__}: {bad[0].exception()}" if bad else \
+                            f"not ready within {READY_TIMEOUT_S:g} s"
+                        raise RuntimeError(f"the worker processes did not start ({why})") from None
             for f in futs:
                 f.result()
         self.startup_s = time.perf_counter() - t0
@@ -393,6 +401,3 @@ def prepare_out(spec: CampaignSpec, out: Path, resume: bool) -> tuple[list, int]
     todo = missing_flights(spec, done)
     return todo, spec.n_flights - len(todo)
 
-
-def with_duration(spec: CampaignSpec, duration_s: float) -> CampaignSpec:
-    return replace(spec, duration_s=duration_s)
