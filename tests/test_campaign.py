@@ -366,3 +366,14 @@ def test_growing_a_campaign_flies_only_the_new_flights(tmp_path, local_run, caps
     p.write_text(p.read_text().replace("seed = 11", "seed = 12"))          # other draws: not the same campaign
     assert main(["campaign", str(p), "--out", str(out), "--resume"]) == 2
     assert "holds a different campaign" in capsys.readouterr().err
+
+
+def test_base_events_kept_or_replaced():
+    from pmrac_mav.campaign.spec import flight_scenario
+
+    keep = _spec(base_events="keep", params={"payload_kg": 0.3, "payload_time_s": 30.0})
+    sc = flight_scenario(keep, draw(keep, 0))
+    assert [(e.type, e.t_s) for e in sc.events] == [("wind", 10.0), ("rotor", 25.0), ("payload", 30.0)]
+    assert flight_scenario(_spec(), draw(_spec(), 0)).events == ()
+    with pytest.raises(ConfigError, match="duration_s: 20 s ends before event 1"):
+        _spec(base_events="keep", duration_s=20.0)
