@@ -7,7 +7,9 @@ draws of the spec, every controller):
   files — the reference compute time ``T1``;
 - **per-flight overhead**: per flight, the time outside the runner's timed
   closed loop (drawing the parameters, building the scenario, plant and
-  controller, metrics, the row): ``flight_s - wall_s``; median and p95;
+  controller, metrics, the row): ``flight_s - wall_s``; median and p95; and
+  the time outside the compiled kernel itself (the above plus the Python
+  between kernel calls, mostly numpy drawing the sensor-noise blocks);
 - **local, 2 workers**: the whole campaign path (chunks, a process pool of 2,
   one Parquet file per chunk) — ``T2``; parallel efficiency ``T1 / (2 T2)``;
 - **Dask, 2 workers**: the same through a real scheduler and 2 worker
@@ -82,6 +84,41 @@ def _parallel(spec, backend, todo, label, pids):
     return st, cpu
 
 
+KERNEL_PROBE_FLIGHTS = 30
+
+
+def _outside_kernel(spec, tasks) -> dict:
+    """Per flight, everything but the compiled closed-loop kernel (setup, noise blocks, metrics, row).
+
+    Times each call of :func:`pmrac_mav.sim.runner.closed_loop` through a wrapper installed for
+    this measurement only (the flights are the same; the wrapper adds ~1 µs per call).
+    """
+    from ..sim import runner
+
+    kernel = runner.closed_loop
+    spent = [0.0]
+
+    def timed(*a):
+        t = time.perf_counter()
+        try:
+            return kernel(*a)
+        finally:
+            spent[0] += time.perf_counter() - t
+
+    out = []
+    runner.closed_loop = timed
+    try:
+        for n, ctrl in tasks:
+            spent[0] = 0.0
+            t = time.perf_counter()
+            ex.fly(spec, n, ctrl)
+            out.append(1e3 * (time.perf_counter() - t - spent[0]))
+    finally:
+        runner.closed_loop = kernel
+    a = np.array(out)
+    return {"median": float(np.median(a)), "p95": float(np.percentile(a, 95)), "flights": len(a)}
+
+
 def run_bench(spec_path=None, draws: int = 40, dask: bool = True, full: bool = False, workers: int = 2) -> dict:
     from .spec import load_spec
 
@@ -106,6 +143,7 @@ def run_bench(spec_path=None, draws: int = 40, dask: bool = True, full: bool = F
                      "loop_s_median": float(np.median([r["wall_s"] for r in rows if r.get("wall_s")]))}
     res["overhead_ms"] = {"median": float(np.median(over)), "p95": float(np.percentile(over, 95)),
                           "max": float(over.max())}
+    res["outside_kernel_ms"] = _outside_kernel(spec, todo[:KERNEL_PROBE_FLIGHTS])
 
     # local pool
     backend = ex.LocalBackend(spec, workers)
@@ -176,7 +214,11 @@ def format_bench(res: dict) -> str:
          f"serial, in this process:      {s['wall_s']:7.2f} s  {s['flights_per_s']:6.2f} flights/s  "
          f"(closed loop median {1e3 * s['loop_s_median']:.1f} ms/flight)",
          f"per-flight overhead outside the compiled loop: median {res['overhead_ms']['median']:.2f} ms, "
-         f"p95 {res['overhead_ms']['p95']:.2f} ms, max {res['overhead_ms']['max']:.2f} ms",
+         f"p95 {res['overhead_ms']['p95']:.2f} ms, max {res['overhead_ms']['max']:.2f} ms (outside simulate's "
+         f"timed loop)",
+         f"per-flight time outside the compiled kernel (also the sensor-noise blocks drawn by numpy): median "
+         f"{res['outside_kernel_ms']['median']:.2f} ms, p95 {res['outside_kernel_ms']['p95']:.2f} ms "
+         f"({res['outside_kernel_ms']['flights']} flights)",
          f"local pool, {lo['workers']} workers:        {lo['wall_s']:7.2f} s  {lo['flights_per_s']:6.2f} flights/s  "
          f"efficiency {100 * lo['efficiency']:.1f} %  scheduling {100 * lo['scheduling_share']:.1f} %  "
          f"({lo['chunks']} chunks; start-up {lo['startup_s']:.1f} s, excluded); CPU-time efficiency "
