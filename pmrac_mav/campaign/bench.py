@@ -25,6 +25,8 @@ draws of the spec, every controller):
   machinery itself costs, where the wall-clock efficiency also shows how much
   of the cores the campaign got.
 
+The three modes run in turn, ``rounds`` times (the pool and the cluster stay
+up); each mode's shortest round counts, and every round's figures are kept.
 Worker start-up (spawning, loading the compiled kernels) is excluded from the
 parallel timings and reported apart.  The load average is recorded: on a
 shared machine the parallel figures drop when other processes use the cores.
@@ -119,7 +121,16 @@ def _outside_kernel(spec, tasks) -> dict:
     return {"median": float(np.median(a)), "p95": float(np.percentile(a, 95)), "flights": len(a)}
 
 
-def run_bench(spec_path=None, draws: int = 40, dask: bool = True, full: bool = False, workers: int = 2) -> dict:
+def run_bench(spec_path=None, draws: int = 40, dask: bool = True, full: bool = False, workers: int = 2,
+              rounds: int = 3) -> dict:
+    """Serial, local and Dask runs of the same flights, ``rounds`` times in turn; the best round counts.
+
+    On a shared machine the CPU the benchmark gets changes from minute to minute; taking the
+    shortest time of each mode over interleaved rounds compares the modes at their best moment
+    (every round's figures are in the result too).
+    """
+    import contextlib
+
     from .spec import load_spec
 
     full_spec = load_spec(spec_path or bundled_spec())
@@ -127,51 +138,57 @@ def run_bench(spec_path=None, draws: int = 40, dask: bool = True, full: bool = F
     todo = ex.missing_flights(spec, set())
     res: dict = {"machine": {"cpus": ex.default_workers(), "python": platform.python_version(),
                              "loadavg_start": _load()},
-                 "spec": str(full_spec.file), "flights": len(todo), "flight_s_simulated": spec.duration_s}
-
-    # serial reference
+                 "spec": str(full_spec.file), "flights": len(todo), "flight_s_simulated": spec.duration_s,
+                 "rounds": rounds}
     t = time.perf_counter()
     ex.prepare_worker(spec)
     res["warmup_s"] = time.perf_counter() - t
-    t = time.perf_counter()
-    c = time.process_time()
-    rows, _, _ = ex.run_chunk(spec, todo)
-    t1 = time.perf_counter() - t
-    cpu1 = time.process_time() - c
-    over = np.array([r["overhead_s"] for r in rows if r.get("error") is None]) * 1e3
-    res["serial"] = {"wall_s": t1, "cpu_s": cpu1, "flights_per_s": len(todo) / t1,
-                     "loop_s_median": float(np.median([r["wall_s"] for r in rows if r.get("wall_s")]))}
+    runs: dict[str, list] = {"serial": [], "local": [], "dask": []}
+    over = []
+    with contextlib.ExitStack() as stack:
+        local = ex.LocalBackend(spec, workers)
+        stack.callback(local.close)
+        res["local_startup_s"] = local.startup_s
+        dask_b = dask_pids = None
+        if dask:
+            try:
+                from .cluster import local_cluster
+
+                addr, dask_pids = stack.enter_context(local_cluster(workers))
+                dask_b = ex.DaskBackend(spec, addr, timeout_s=60.0)
+                stack.callback(dask_b.close)
+                res["dask_startup_s"] = dask_b.startup_s
+            except ImportError:
+                res["dask"] = {"skipped": "distributed is not installed (pip install 'pmrac-mav[campaign]')"}
+        for _ in range(max(1, rounds)):
+            t, c = time.perf_counter(), time.process_time()
+            rows, _, _ = ex.run_chunk(spec, todo)
+            runs["serial"].append({"wall_s": time.perf_counter() - t, "cpu_s": time.process_time() - c,
+                                   "loop_s_median": float(np.median([r["wall_s"] for r in rows if r.get("wall_s")]))})
+            over += [1e3 * r["overhead_s"] for r in rows if r.get("error") is None]
+            st, cpu = _parallel(spec, local, todo, "local", list(local.pool._processes))
+            runs["local"].append({"wall_s": st.wall_s, "cpu_s": cpu, "chunks": st.chunks,
+                                  "scheduling_share": st.scheduling_share})
+            if dask_b is not None:
+                st, cpu = _parallel(spec, dask_b, todo, "dask", dask_pids)
+                runs["dask"].append({"wall_s": st.wall_s, "cpu_s": cpu, "chunks": st.chunks,
+                                     "scheduling_share": st.scheduling_share})
+    over = np.array(over)
     res["overhead_ms"] = {"median": float(np.median(over)), "p95": float(np.percentile(over, 95)),
                           "max": float(over.max())}
     res["outside_kernel_ms"] = _outside_kernel(spec, todo[:KERNEL_PROBE_FLIGHTS])
-
-    # local pool
-    backend = ex.LocalBackend(spec, workers)
-    try:
-        st, cpu = _parallel(spec, backend, todo, "local", list(backend.pool._processes))
-    finally:
-        backend.close()
-    res["local"] = {"workers": workers, "startup_s": backend.startup_s, "wall_s": st.wall_s,
-                    "cpu_s": cpu, "cpu_efficiency": cpu1 / cpu,
-                    "chunks": st.chunks, "flights_per_s": len(todo) / st.wall_s,
-                    "efficiency": t1 / (workers * st.wall_s), "scheduling_share": st.scheduling_share}
-
-    if dask:
-        try:
-            from .cluster import local_cluster
-
-            with local_cluster(workers) as (addr, pids):
-                b = ex.DaskBackend(spec, addr, timeout_s=60.0)
-                try:
-                    st, cpu = _parallel(spec, b, todo, "dask", pids)
-                finally:
-                    b.close()
-            res["dask"] = {"workers": workers, "startup_s": b.startup_s, "wall_s": st.wall_s, "chunks": st.chunks,
-                           "cpu_s": cpu, "cpu_efficiency": cpu1 / cpu,
-                           "flights_per_s": len(todo) / st.wall_s, "efficiency": t1 / (workers * st.wall_s),
-                           "scheduling_share": st.scheduling_share}
-        except ImportError:
-            res["dask"] = {"skipped": "distributed is not installed (pip install 'pmrac-mav[campaign]')"}
+    best = {k: min(v, key=lambda r: r["wall_s"]) for k, v in runs.items() if v}
+    t1, cpu1 = best["serial"]["wall_s"], min(r["cpu_s"] for r in runs["serial"])
+    res["serial"] = dict(best["serial"], flights_per_s=len(todo) / t1, rounds=runs["serial"])
+    for k in ("local", "dask"):
+        if k in best:
+            b = best[k]
+            res[k] = dict(b, workers=workers, startup_s=res.get(f"{k}_startup_s"),
+                          flights_per_s=len(todo) / b["wall_s"], efficiency=t1 / (workers * b["wall_s"]),
+                          cpu_efficiency=cpu1 / min(r["cpu_s"] for r in runs[k]),
+                          efficiency_per_round=[s_["wall_s"] / (workers * r["wall_s"])
+                                                for s_, r in zip(runs["serial"], runs[k])],
+                          rounds=runs[k])
 
     res["full_spec_flights"] = full_spec.n_flights
     res["projected_full_s"] = full_spec.n_flights / res["local"]["flights_per_s"]
@@ -210,7 +227,11 @@ def format_bench(res: dict) -> str:
     le = " / ".join(f"{x:.2f}" for x in m["loadavg_end"])
     s, lo = res["serial"], res["local"]
     L = [f"machine: {m['cpus']} CPUs, Python {m['python']}; load average (1/5/15 min) {la} at start, {le} at end",
-         f"flights: {res['flights']} ({res['flight_s_simulated']:g} s each) from {res['spec']}", "",
+         f"flights: {res['flights']} ({res['flight_s_simulated']:g} s each) from {res['spec']}; best of "
+         f"{res['rounds']} interleaved rounds (efficiency per round: local "
+         f"{', '.join(f'{100 * e:.0f} %' for e in res['local']['efficiency_per_round'])}"
+         + (f"; Dask {', '.join(f'{100 * e:.0f} %' for e in res['dask']['efficiency_per_round'])}"
+            if 'efficiency_per_round' in (res.get('dask') or {}) else "") + ")", "",
          f"serial, in this process:      {s['wall_s']:7.2f} s  {s['flights_per_s']:6.2f} flights/s  "
          f"(closed loop median {1e3 * s['loop_s_median']:.1f} ms/flight)",
          f"per-flight overhead outside the compiled loop: median {res['overhead_ms']['median']:.2f} ms, "

@@ -64,6 +64,7 @@ def _parser(kind: str) -> _Parser:
         p.add_argument("--full", action="store_true", help="also fly the whole spec (1000 draws x 3 "
                        "controllers for the thesis envelope) on 2 local workers and time it")
         p.add_argument("--draws", type=int, default=40, help="draws of the timed runs (default 40)")
+        p.add_argument("--rounds", type=int, default=3, help="interleaved rounds, the best counts (default 3)")
         p.add_argument("--no-dask", action="store_true", help="skip the Dask measurement")
     return p
 
@@ -212,7 +213,9 @@ def cmd_bench(a) -> int:
     from .bench import format_bench, run_bench
 
     _need_extras("pyarrow")
-    res = run_bench(a.spec, draws=a.draws, dask=not a.no_dask, full=a.full)
+    if not 1 <= a.rounds <= 100 or not 1 <= a.draws <= 100000:
+        raise _usage_error("campaign --bench: --rounds must be in [1, 100] and --draws in [1, 100000]")
+    res = run_bench(a.spec, draws=a.draws, dask=not a.no_dask, full=a.full, rounds=a.rounds)
     print(json.dumps(res) if a.json else format_bench(res))
     return EXIT_OK
 
