@@ -122,3 +122,15 @@ def test_no_python311_only_syntax_or_stdlib(path):
         elif isinstance(node, ast.Name) and node.id in PY311_BUILTINS and not _guarded(node, parents):
             bad.append(f"line {node.lineno}: {node.id}")
     assert not bad, "Python 3.11-only (the package supports 3.10): " + "; ".join(bad)
+
+
+def test_campaign_spec_finds_bundled_names(tmp_path):
+    """A campaign spec may name the bundled scenario and vehicle, as the command line does."""
+    pytest.importorskip("pmrac_mav.campaign.spec")
+    from pmrac_mav.campaign.spec import spec_from_dict
+    from pmrac_mav.resources import find_scenario, find_vehicle
+
+    spec = spec_from_dict({"scenario": "thesis_rotor3_wind", "draws": 2, "seed": 1,
+                           "params": {"vehicle": "px4_sih_quadx"}}, file=tmp_path / "c.toml")
+    text = repr(spec)
+    assert str(find_scenario("thesis_rotor3_wind")) in text and str(find_vehicle()) in text

@@ -79,7 +79,7 @@ def _bins(x: np.ndarray, categorical: bool):
 
 def _categorical(manifest, name: str) -> bool:
     """True if the spec draws parameter ``name`` from a grid or a list of choices (or fixes it)."""
-    import tomllib
+    from ..config.schema import tomllib  # tomllib, or tomli on Python 3.10
 
     try:
         p = tomllib.loads(manifest.get("spec_text") or "").get("params", {}).get(name)
@@ -296,7 +296,7 @@ def write_report(out: Path, worst: int = 5) -> tuple[str, list[Path]]:
 
 def _success_of(manifest) -> tuple[float, str]:
     """The success criterion recorded in the manifest's spec text (defaults if absent)."""
-    import tomllib
+    from ..config.schema import tomllib  # tomllib, or tomli on Python 3.10
 
     try:
         s = tomllib.loads(manifest.get("spec_text") or "").get("success", {})

@@ -341,18 +341,24 @@ def spec_from_dict(data: dict, *, file: str | Path | None = None, base_dir: str 
     base_dir = Path(base_dir)
     _keys(data, _TOP_KEYS, "", file)
 
-    def path_of(key, value):
+    def path_of(key, value, kind):
+        """A file relative to the spec's directory, else a bundled/user name (pmrac_mav.resources)."""
         if not isinstance(value, str) or not value:
-            raise ConfigError(file, key, f"expected a file path (string), got {value!r}")
+            raise ConfigError(file, key, f"expected a file path or name (string), got {value!r}")
         p = Path(value)
         p = (p if p.is_absolute() else base_dir / p).resolve()
-        if not p.is_file():
-            raise ConfigError(file, key, f"no such file {value!r} ({p})")
-        return p
+        if p.is_file():
+            return p
+        from ..resources import find
+
+        try:
+            return find(kind, value)
+        except ConfigError:
+            raise ConfigError(file, key, f"no such file {value!r} ({p}) and no {kind[:-1]} of that name") from None
 
     if "scenario" not in data:
         raise ConfigError(file, "scenario", "required key is missing (the base scenario file)")
-    base_path = path_of("scenario", data["scenario"])
+    base_path = path_of("scenario", data["scenario"], "scenarios")
     try:
         base = load_scenario(base_path)
     except ConfigError as exc:
@@ -375,7 +381,7 @@ def spec_from_dict(data: dict, *, file: str | Path | None = None, base_dir: str 
 
     cpath = base.controller_path
     if "controller" in data:
-        cpath = path_of("controller", data["controller"])
+        cpath = path_of("controller", data["controller"], "controllers")
         try:
             ccfg = load_controller_config(cpath)
         except ConfigError as exc:
@@ -436,7 +442,7 @@ def spec_from_dict(data: dict, *, file: str | Path | None = None, base_dir: str 
     if "vehicle" in params:
         for i, v in enumerate(params["vehicle"].values):
             key = "params.vehicle" + ("" if params["vehicle"].kind == "fixed" else f".values[{i}]")
-            vp = path_of(key, v)
+            vp = path_of(key, v, "vehicles")
             try:
                 vehicles[v] = (load_vehicle(vp), vp)
             except ConfigError as exc:
