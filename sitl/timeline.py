@@ -3,7 +3,7 @@
 One player serves the in-process simulator and the MAVLink SITL (which plays
 it on its own clock), so a scenario means the same thing in both.  The
 meaning of each event is defined once, by the timeline functions of
-:mod:`pmrac_mav.config.scenario` (``efficiencies_at``, ``wind_at``,
+:mod:`pmrac_mav.model.timeline` (``efficiencies_at``, ``wind_at``,
 ``payload_at``); the player only decides *when* to re-evaluate them: at each
 event and, while a ramp is running, at every call.
 """
@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from pmrac_mav.config.scenario import efficiencies_at, payload_at, wind_at
+from pmrac_mav.model.timeline import efficiencies_at, payload_at, wind_at
 
 
 class TimelinePlayer:

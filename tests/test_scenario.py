@@ -14,14 +14,11 @@ from pmrac_mav.config.scenario import (
     RotorEvent,
     WindEvent,
     describe_scenario_schema,
-    efficiencies_at,
-    gust_ned,
     load_scenario,
-    payload_at,
     scenario_from_dict,
-    wind_at,
     wind_mean_ned,
 )
+from pmrac_mav.model.timeline import efficiencies_at, gust_ned, payload_at, wind_at
 
 from conftest import ROOT
 SCENARIOS = ROOT / "configs" / "scenarios"

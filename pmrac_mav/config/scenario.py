@@ -32,9 +32,8 @@ Events are sorted stably by ``t_s`` (events at the same time keep their file
 order); error messages use the index in the file, 0-based like every TOML
 array in error keys (``events[0]`` is the first ``[[events]]`` table).
 
-Semantics of the timeline (implemented by :func:`efficiencies_at`,
-:func:`wind_at`, :func:`payload_at`, which the simulator and the profile
-player share):
+Semantics of the timeline (implemented by :mod:`pmrac_mav.model.timeline`,
+which the simulator and the profile player share):
 
 - ``rotor``: the motor's efficiency lambda_i goes to ``efficiency``, linearly
   over ``ramp_s`` (0 = at once) from the value it has at ``t_s``.
@@ -55,13 +54,13 @@ player share):
 from __future__ import annotations
 
 import dataclasses
-import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, ClassVar, NamedTuple
+from typing import Any, ClassVar
 
 import numpy as np
 
+from ..model.wind import wind_from_speed_dir
 from .schema import ConfigError, build, describe, load_toml, param
 from .sensors import SensorsConfig
 from .vehicle import VehicleConfig, load_vehicle
@@ -260,13 +259,10 @@ class Event:
 
 
 @dataclass(frozen=True, kw_only=True)
-class RotorEvent(Event):
-    """Set (or ramp) the true efficiency lambda of one rotor."""
+class _MotorEvent(Event):
+    """An event about one rotor, numbered as PX4 numbers the quad-X motors."""
 
-    type: ClassVar[str] = "rotor"
     motor: int = param(unit="", lo=1, hi=4, doc="rotor number, PX4 quad-X, 1-based")
-    efficiency: float = param(lo=0.0, hi=1.0, doc="lambda: 1 nominal, 0.8 = 20 % loss, 0 = off")
-    ramp_s: float = param(0.0, unit="s", lo=0.0, hi=600.0, doc="linear ramp from the current value")
 
     @property
     def index(self) -> int:
@@ -275,27 +271,26 @@ class RotorEvent(Event):
 
 
 @dataclass(frozen=True, kw_only=True)
-class MotorOffEvent(Event):
-    """Stop one motor (lambda = 0) until a motor_on event."""
+class RotorEvent(_MotorEvent):
+    """Set (or ramp) the true efficiency lambda of one rotor."""
 
-    type: ClassVar[str] = "motor_off"
-    motor: int = param(unit="", lo=1, hi=4, doc="rotor number, 1-based")
-
-    @property
-    def index(self) -> int:
-        return self.motor - 1
+    type: ClassVar[str] = "rotor"
+    efficiency: float = param(lo=0.0, hi=1.0, doc="lambda: 1 nominal, 0.8 = 20 % loss, 0 = off")
+    ramp_s: float = param(0.0, unit="s", lo=0.0, hi=600.0, doc="linear ramp from the current value")
 
 
 @dataclass(frozen=True, kw_only=True)
-class MotorOnEvent(Event):
+class MotorOffEvent(_MotorEvent):
+    """Stop one motor (lambda = 0) until a motor_on event."""
+
+    type: ClassVar[str] = "motor_off"
+
+
+@dataclass(frozen=True, kw_only=True)
+class MotorOnEvent(_MotorEvent):
     """Restart one motor (back to the efficiency the rotor events define)."""
 
     type: ClassVar[str] = "motor_on"
-    motor: int = param(unit="", lo=1, hi=4, doc="rotor number, 1-based")
-
-    @property
-    def index(self) -> int:
-        return self.motor - 1
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -359,17 +354,11 @@ EVENT_TYPES: dict[str, type] = {
 
 
 def wind_mean_ned(event: WindEvent) -> np.ndarray:
-    """Mean wind vector NED (m/s) of a wind event (where the air moves TO).
-
-    ``speed + from_deg``: the air comes from bearing ``from_deg`` and moves the
-    opposite way, ``-speed (cos from, sin from, 0)``; from 270 deg is +East.
-    """
+    """Mean wind vector NED (m/s) of a wind event (where the air moves TO; see
+    :func:`pmrac_mav.model.wind.wind_from_speed_dir` for ``speed + from_deg``)."""
     if event.mean_ned_m_s is not None:
         return np.array(event.mean_ned_m_s, dtype=float)
-    a = math.radians(event.from_deg)
-    w = np.array([-event.speed_m_s * math.cos(a), -event.speed_m_s * math.sin(a), 0.0])
-    w[np.abs(w) < 1e-12 * max(event.speed_m_s, 1.0)] = 0.0  # exact zeros for 0/90/180/270 deg
-    return w + 0.0  # no negative zeros
+    return wind_from_speed_dir(event.speed_m_s, event.from_deg)
 
 
 # --------------------------------------------------------------------------- the scenario
@@ -624,86 +613,3 @@ def describe_scenario_schema() -> list[tuple[str, str, str, str]]:
     for typ, cls in EVENT_TYPES.items():
         rows.extend(describe(cls, f"events[type={typ}]"))
     return rows
-
-
-# --------------------------------------------------------------------------- timeline evaluation
-def efficiencies_at(events, t: float, n_rotors: int = 4) -> np.ndarray:
-    """True rotor efficiencies lambda (0-based array) at time ``t`` from a sorted timeline."""
-    start = np.ones(n_rotors)
-    target = np.ones(n_rotors)
-    t0 = np.zeros(n_rotors)
-    ramp = np.zeros(n_rotors)
-    off = np.zeros(n_rotors, dtype=bool)
-
-    def value(i: int, tau: float) -> float:
-        if ramp[i] <= 0.0 or tau >= t0[i] + ramp[i]:
-            return float(target[i])
-        return float(start[i] + (target[i] - start[i]) * (tau - t0[i]) / ramp[i])
-
-    for ev in events:
-        if ev.t_s > t:
-            break
-        if ev.type == "rotor":
-            i = ev.motor - 1
-            start[i] = value(i, ev.t_s)
-            target[i], t0[i], ramp[i] = ev.efficiency, ev.t_s, ev.ramp_s
-        elif ev.type == "motor_off":
-            off[ev.motor - 1] = True
-        elif ev.type == "motor_on":
-            off[ev.motor - 1] = False
-    lam = np.array([value(i, t) for i in range(n_rotors)])
-    lam[off] = 0.0
-    return lam
-
-
-class WindState(NamedTuple):
-    mean_ned_m_s: np.ndarray      # mean wind (ramped), NED, m/s
-    gust_ned_m_s: np.ndarray      # sum of active (1 - cos) gusts, NED, m/s
-    turbulence_m_s: float         # turbulence intensity, 1-sigma per axis
-    turbulence_tau_s: float       # turbulence correlation time
-
-
-def gust_ned(event: GustEvent, t: float) -> np.ndarray:
-    """Velocity of a (1 - cos) gust at time ``t`` (zero outside it)."""
-    tau = t - event.t_s
-    if tau < 0.0 or tau > event.duration_s:
-        return np.zeros(3)
-    shape = 0.5 * (1.0 - math.cos(2.0 * math.pi * tau / event.duration_s))
-    return np.array(event.amplitude_ned_m_s, dtype=float) * shape
-
-
-def wind_at(events, t: float) -> WindState:
-    """Deterministic wind state at time ``t`` (the stochastic turbulence is the simulator's)."""
-    start = np.zeros(3)
-    target = np.zeros(3)
-    t0, ramp = 0.0, 0.0
-    turb, tau = 0.0, 2.0
-    gust = np.zeros(3)
-
-    def mean(x: float) -> np.ndarray:
-        if ramp <= 0.0 or x >= t0 + ramp:
-            return target.copy()
-        return start + (target - start) * ((x - t0) / ramp)
-
-    for ev in events:
-        if ev.t_s > t:
-            break
-        if ev.type == "wind":
-            start = mean(ev.t_s)
-            target = wind_mean_ned(ev)
-            t0, ramp = ev.t_s, ev.ramp_s
-            turb, tau = ev.turbulence_m_s, ev.turbulence_tau_s
-        elif ev.type == "gust":
-            gust = gust + gust_ned(ev, t)
-    return WindState(mean(t), gust, float(turb), float(tau))
-
-
-def payload_at(events, t: float) -> tuple[float, np.ndarray]:
-    """(payload mass kg, payload principal inertia kg m^2) attached at time ``t``."""
-    mass, inertia = 0.0, np.zeros(3)
-    for ev in events:
-        if ev.t_s > t:
-            break
-        if ev.type == "payload":
-            mass, inertia = ev.mass_kg, np.array(ev.inertia_kg_m2, dtype=float)
-    return mass, inertia

@@ -18,7 +18,7 @@ profiles) and :class:`MavsdkInjector` (MAVSDK 4.1 ``FailureAsync`` /
 ``ParamAsync``).
 
 Profiles reuse the scenario timeline semantics of
-:mod:`pmrac_mav.config.scenario` (``efficiencies_at``, ``wind_at``): rotor
+:mod:`pmrac_mav.model.timeline` (``efficiencies_at``, ``wind_at``): rotor
 and wind ramps and (1 - cos) gusts are sent as a series of parameter updates
 (at :data:`PROFILE_TICK_S` of vehicle time); vertical wind and payload events
 cannot be expressed with these parameters and are reported and skipped.
@@ -35,7 +35,7 @@ import time
 
 import numpy as np
 
-from ..config.scenario import efficiencies_at, wind_at
+from ..model.timeline import efficiencies_at, wind_at
 from ..model.wind import horizontal_wind
 from ..link.transport import (
     AUTOPILOT_COMPONENT_ID, PymavlinkTransport, TransportClosed, decode_param_int, encode_param_int, is_armed,
