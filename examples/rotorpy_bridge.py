@@ -27,6 +27,8 @@ from pmrac_mav.core import layout as L
 from pmrac_mav.model.effectiveness import moment_map
 
 FLIP = np.array([1.0, -1.0, -1.0])  # (x, y, z-up) world / FLU body  <->  NED-like world / FRD body
+ROTORPY_G = 9.81
+"""Gravity of RotorPy's plant (``rotorpy.vehicles.multirotor``: ``g = 9.81``), not ours: its hover."""
 
 
 def vehicle_from_rotorpy(quad_params: dict) -> VehicleConfig:
@@ -42,7 +44,7 @@ def vehicle_from_rotorpy(quad_params: dict) -> VehicleConfig:
     """
     k_eta = quad_params["k_eta"]
     t_max = k_eta * quad_params["rotor_speed_max"] ** 2
-    w_h = (quad_params["mass"] * 9.81 / (4 * k_eta)) ** 0.5
+    w_h = (quad_params["mass"] * ROTORPY_G / (4 * k_eta)) ** 0.5
     k_d = quad_params.get("k_d", 0.0)
     k_z = quad_params.get("k_z", 0.0)
     rotors = []
@@ -113,7 +115,7 @@ def fly(controller, quad_params, duration_s: float):
     traj = ThreeDCircularTraj(radius=np.array([1.0, 1.0, 0.0]), freq=np.array([0.2, 0.2, 0.0]))
     # start in hover on the trajectory (RotorPy's default initial state spins the rotors at
     # another vehicle's hover speed and puts the vehicle 1 m off the circle)
-    w_hover = (quad_params["mass"] * 9.81 / (4 * quad_params["k_eta"])) ** 0.5
+    w_hover = (quad_params["mass"] * ROTORPY_G / (4 * quad_params["k_eta"])) ** 0.5
     initial = {"x": np.array(traj.update(0.0)["x"], dtype=float), "v": np.zeros(3),
                "q": np.array([0.0, 0.0, 0.0, 1.0]), "w": np.zeros(3), "wind": np.zeros(3),
                "rotor_speeds": np.full(4, w_hover)}

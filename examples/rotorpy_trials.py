@@ -35,7 +35,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from rotorpy_bridge import FLIP, vehicle_from_rotorpy  # noqa: E402
+from rotorpy_bridge import FLIP, ROTORPY_G, vehicle_from_rotorpy  # noqa: E402
 
 from pmrac_mav.controller import Controller  # noqa: E402
 
@@ -88,11 +88,11 @@ def trial(quad_params, arch, rate_hz, eff, rotor, ref, wind, duration_s=5.0, con
 
     veh = vehicle_from_rotorpy(quad_params)
     ctrl = Controller(veh, config, architecture=arch)
-    hover_w = math.sqrt(quad_params["mass"] * 9.81 / (4 * quad_params["k_eta"]))
+    hover_w = math.sqrt(quad_params["mass"] * ROTORPY_G / (4 * quad_params["k_eta"]))
     state = {"x": np.zeros(3), "v": np.zeros(3), "q": np.array([0.0, 0.0, 0.0, 1.0]), "w": np.zeros(3),
              "wind": np.array(wind, dtype=float), "rotor_speeds": np.full(4, hover_w)}
     plant = Multirotor(quad_params, initial_state=state, control_abstraction="cmd_motor_thrusts", aero=AERO)
-    hover_t = quad_params["mass"] * 9.81 / 4
+    hover_t = quad_params["mass"] * ROTORPY_G / 4
     from pmrac_mav.core import layout as L
     ctrl.S[L.S_U:L.S_U + 4] = hover_t
     ctrl.S[L.S_SLAG:L.S_SLAG + 4] = hover_t

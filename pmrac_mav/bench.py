@@ -21,6 +21,8 @@ import time
 
 import numpy as np
 
+from .core.constants import G
+
 DEFAULT_SCENARIO = "thesis_rotor3_wind"
 DEFAULT_CALLS = 20000
 DEFAULT_REPS = 5
@@ -103,7 +105,7 @@ def bench_plant(calls: int = DEFAULT_CALLS) -> dict:
     from sitl.plant import Plant
 
     p = Plant(_vehicle(), seed=0, initial_pos_ned=(0.0, 0.0, -2.0))
-    hover = np.full(4, 9.80665 / 4)
+    hover = np.full(4, G / 4)
     p.reset((0.0, 0.0, -2.0), 0.0, motor_thrust_n=hover)
     from sitl.dynamics import rk4_step
 

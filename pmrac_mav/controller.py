@@ -24,6 +24,7 @@ import numpy as np
 from .config.controller import ARCHITECTURES, PARAMETRISATIONS, ControllerConfig
 from .config.vehicle import VehicleConfig
 from .core import layout as L
+from .core.constants import G
 from .core.step import inner_step, outer_step
 from .model import effectiveness as eff
 
@@ -48,14 +49,14 @@ REF_INERTIA_KG_M2 = (0.025, 0.025, 0.030)
 
 def _att_lambda_metric(W_M: np.ndarray, J: np.ndarray, hover_thrust_n: float) -> float:
     """``Σ_i |J⁻¹ W_M[:, i]|² s_h²``: the hover excitation of the attitude λ̂ law (its loop gain per Γ)."""
-    G = np.linalg.solve(J, W_M) * hover_thrust_n
-    return float((G ** 2).sum())
+    gains = np.linalg.solve(J, W_M) * hover_thrust_n
+    return float((gains ** 2).sum())
 
 
 def _ref_att_lambda_metric() -> float:
     r, k = 0.2, 0.02
     W = np.array([[r, -r, -r, r], [r, -r, r, -r], [k, k, -k, -k]])
-    return _att_lambda_metric(W, np.diag(REF_INERTIA_KG_M2), REF_MASS_KG * 9.80665 / 4.0)
+    return _att_lambda_metric(W, np.diag(REF_INERTIA_KG_M2), REF_MASS_KG * G / 4.0)
 
 
 #: Weight of the horizontal predictor error in the thrust-channel λ̂ law
@@ -164,7 +165,7 @@ def _build_parameters(vehicle: VehicleConfig, config: ControllerConfig, architec
     # θ̂_d,att: bandwidth √Γ / J_ii  ->  Γ scaled by (J_ii / J_ref,ii)²
     put(L.P_G_D_ATT, np.asarray(a.gamma_theta_d, dtype=float)
         * (np.diag(J) / np.asarray(REF_INERTIA_KG_M2)) ** 2)
-    att_scale = _ref_att_lambda_metric() / _att_lambda_metric(W_M, J, vehicle.mass_kg * 9.80665 / 4.0)
+    att_scale = _ref_att_lambda_metric() / _att_lambda_metric(W_M, J, vehicle.mass_kg * G / 4.0)
     put(L.P_G_L_ATT, a.gamma_lambda * att_scale)
     put(L.P_G_AP_POS, p.gamma_theta_ap)
     # Γ_d,pos acts per unit mass²: θ̂_d/m (the disturbance acceleration) then

@@ -33,6 +33,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from pmrac_mav.core.allocation import thrust_curve
 from pmrac_mav.link.transport import AUTOPILOT_COMPONENT_ID, PX4_MODE_OFFBOARD, mavlink
 from pmrac_mav.model.effectiveness import command_to_thrust
 from pmrac_mav.model.wind import horizontal_wind
@@ -57,6 +58,8 @@ MAX_CHUNK_S = 0.01
 """Longest physics chunk between two checks (failsafes, timeline ramps)."""
 LOG_RATE_HZ = 50.0
 """Truth log (``--log``) rate, simulated time."""
+
+_thrust_curve = thrust_curve.py_func  # the curve on Python floats (no numba dispatch per call)
 
 
 @dataclass(frozen=True)
@@ -279,13 +282,13 @@ class VehicleCore:
         self.plant.cmd[:] = self.thrust_cmd
 
     def set_motor_cmd_list(self, cmd) -> None:
-        """:meth:`set_motor_cmd` for 4 Python floats (the setpoint path; same arithmetic as
-        :func:`command_to_thrust`, element by element)."""
+        """:meth:`set_motor_cmd` for 4 Python floats (the setpoint path; the thrust curve
+        :func:`~pmrac_mav.core.allocation.thrust_curve`, element by element)."""
         v = self.vehicle
         tmax, f = v.thrust_max_n, v.thrust_curve_factor
         c = [min(max(x, 0.0), 1.0) if x == x and abs(x) != math.inf else 0.0 for x in cmd]
         self.motor_cmd[:] = c
-        thrust = [tmax * (f * x * x + (1.0 - f) * x) for x in c]
+        thrust = [_thrust_curve(x, tmax, f) for x in c]
         self.thrust_cmd[:] = thrust
         self.plant.cmd[:] = thrust
 

@@ -47,10 +47,8 @@ import math
 
 import numpy as np
 
+from pmrac_mav.core.constants import G
 from pmrac_mav.jit import kernel
-
-G = 9.80665
-"""Standard gravity (m/s²), DESIGN §1."""
 
 # --- state layout --------------------------------------------------------------
 X_POS = 0

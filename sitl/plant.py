@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pmrac_mav.config.sensors import SensorsConfig
+from pmrac_mav.core.constants import G
 from pmrac_mav.jit import kernel
 
 from .dynamics import (
@@ -179,7 +180,7 @@ class Plant:
         tsum = float(np.dot(self.lam, self.x[X_MOTOR:X_MOTOR + 4]))
         q = self.x[X_Q:X_Q + 4]
         r22 = 1.0 - 2.0 * (q[1] ** 2 + q[2] ** 2)
-        return 9.80665 - tsum * r22 / self.vehicle.mass_kg + self.force_ext_ned[2] / self.vehicle.mass_kg
+        return G - tsum * r22 / self.vehicle.mass_kg + self.force_ext_ned[2] / self.vehicle.mass_kg
 
     # --- time and stepping -----------------------------------------------------------
     @property

@@ -31,6 +31,7 @@ import math
 
 import numpy as np
 
+from pmrac_mav.core.allocation import MINIMUM_YAW_MARGIN
 from pmrac_mav.model.effectiveness import moment_map, thrust_to_command
 
 RATE_LOOP_HZ = 400.0
@@ -39,8 +40,6 @@ DGYRO_CUTOFF_HZ = 30.0
 """Low-pass cut-off of the angular acceleration in the D term (PX4 ``IMU_DGYRO_CUTOFF`` default)."""
 I_FACTOR_RATE_RAD_S = math.radians(400.0)
 """The integral gain fades with the rate error over this (PX4 rate_control.cpp)."""
-MINIMUM_YAW_MARGIN = 0.15
-"""Headroom above full thrust given to yaw (PX4 ControlAllocationSequentialDesaturation)."""
 RATE_MAX_RAD_S = (math.radians(220.0), math.radians(220.0), math.radians(200.0))
 """Rate setpoints are limited to PX4's MC_ROLLRATE_MAX / MC_PITCHRATE_MAX / MC_YAWRATE_MAX defaults."""
 

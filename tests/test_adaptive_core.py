@@ -12,6 +12,7 @@ from pmrac_mav.core.adaptive import attitude_predictor, position_predictor, proj
 from pmrac_mav.core.allocation import allocate, sherman_morrison_apply, sherman_morrison_setup
 from pmrac_mav.core.step import inner_step, outer_step
 from pmrac_mav.model import effectiveness as eff
+from pmrac_mav.core.constants import G
 
 
 
@@ -153,7 +154,7 @@ def test_predictor_error_decays_like_minus_k_e(vehicle, k_dt):
         P[i:i + 3] = 0.0
     P[L.P_G_L_ATT] = 0.0
     P[L.P_G_L_POS] = 0.0
-    hover = vehicle.mass_kg * 9.80665 / 4
+    hover = vehicle.mass_kg * G / 4
     s = np.full(4, hover)  # zero torque, thrust balances gravity: the true plant stays at rest
     S[L.S_W_PREV:L.S_W_PREV + 3] = 0.0
     S[L.S_W_HAT:L.S_W_HAT + 3] = [0.3, -0.2, 0.1]

@@ -14,6 +14,7 @@ from pmrac_mav.config.controller import ControllerConfig, load_controller_config
 from pmrac_mav.config.scenario import RotorEvent, load_scenario
 from pmrac_mav.sim.metrics import step_response
 from pmrac_mav.sim.runner import result_json, simulate
+from pmrac_mav.core.constants import G
 
 S = "configs/scenarios/"
 pytestmark = pytest.mark.slow
@@ -120,7 +121,7 @@ def test_payload_and_gust_events_are_applied():
     t = r.log.t
     window = (t > 8.0) & (t < 9.9)
     total = r.log.cols("thrust_act", "1234").sum(axis=1)
-    assert total[window].mean() == pytest.approx(1.2 * 9.80665, abs=0.3)
+    assert total[window].mean() == pytest.approx(1.2 * G, abs=0.3)
     assert np.abs(r.log.col("pos_d")[window] + 2.0).max() < 0.1
     # the gust reached the plant's wind: peak 4 m/s east in the middle of its 2 s
     assert float(np.max(r.log.col("wind_e"))) == pytest.approx(4.0, abs=0.1)

@@ -16,6 +16,7 @@ from pmrac_mav.link.autopilot import (
     MotorCommand, PositionSample, RatesThrustCommand, StatusText, VehicleStatus, printable,
 )
 from pmrac_mav.runtime.companion import CompanionCore, LinkLost, Phase, RuntimeConfig
+from pmrac_mav.core.constants import G
 
 M = T.mavlink
 PX4_HB = M.MAVLink_heartbeat_message(M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_PX4, 0, 0, M.MAV_STATE_STANDBY, 3)
@@ -323,7 +324,7 @@ def test_rates_output_sends_body_rates_and_collective_thrust_with_allocation_ada
     last = out[-1]
     from pmrac_mav.core import layout as L
 
-    hover = veh.mass_kg * 9.80665 / (4 * ctrl.P[L.P_TMAX])
+    hover = veh.mass_kg * G / (4 * ctrl.P[L.P_TMAX])
     assert 0.5 * hover < last.thrust <= 1.0  # climbing: above the hover thrust
     # normalised as PX4 reads it: thrust relative to the maximum, T_c / (4 T_max)
     assert last.thrust == pytest.approx(ctrl.S[L.S_TC] / (4 * ctrl.P[L.P_TMAX]), rel=1e-9)

@@ -24,6 +24,7 @@ from sitl.mavlink_vehicle import (
     CAPABILITIES, PARAM_SPECS, MavlinkVehicle, MemoryLink, SitlOptions, SitlThread, build_sitl,
 )
 from sitl.plant import Plant
+from pmrac_mav.core.constants import G
 
 VEHICLE_FILE = "configs/vehicles/px4_sih_quadx.toml"
 GCS = (255, 190)
@@ -201,7 +202,7 @@ def test_all_streams_are_sent(vehicle_cfg):
     ess = next(m for m in reversed(gcs.log) if m.get_type() == "EXTENDED_SYS_STATE")
     assert ess.landed_state == M.MAV_LANDED_STATE_ON_GROUND
     imu = next(m for m in reversed(gcs.log) if m.get_type() == "HIGHRES_IMU")
-    assert imu.zacc == pytest.approx(-9.80665, abs=1e-3)  # resting: specific force up
+    assert imu.zacc == pytest.approx(-G, abs=1e-3)  # resting: specific force up
 
 
 def test_mission_protocol_stub(vehicle_cfg):

@@ -9,9 +9,10 @@ import numpy as np
 from pmrac_mav.link.transport import mavlink as M
 
 from sitl.rate_control import allocate, normalised_mix
+from pmrac_mav.core.constants import G
 from test_mavlink_sitl import Gcs, make_sitl
 
-HOVER_U = 9.80665 / 20.0   # the SIH quad: 1 kg, 4 x 5 N
+HOVER_U = G / 20.0   # the SIH quad: 1 kg, 4 x 5 N
 
 
 def rates_target(rates, thrust, time_boot_ms=0, mask=M.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE):

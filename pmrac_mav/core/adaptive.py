@@ -27,6 +27,7 @@ from __future__ import annotations
 import math
 
 from ..jit import kernel
+from .constants import G
 from .layout import (
     P_AP_MAX_ATT, P_AP_MAX_POS, P_BL, P_BLINV, P_D_MAX_ATT, P_D_MAX_POS, P_DFV, P_DM, P_DTW,
     P_D_LEAK_D, P_DZ_ATT, P_DZ_POS, P_EMOD, P_F2D, P_G_AP_ATT, P_G_AP_POS, P_G_D_ATT, P_G_D_POS,
@@ -36,8 +37,6 @@ from .layout import (
     S_E_ATT, S_E_POS, S_LAM_ATT, S_LAM_POS, S_LMM_FULL, S_LMM_SYM, S_LTT, S_N_PREV,
     S_TH_AP_ATT, S_TH_AP_POS, S_TH_D_ATT, S_TH_D_POS, S_V_HAT, S_V_PREV, S_W_HAT, S_W_PREV,
 )
-
-G = 9.80665
 
 
 @kernel

@@ -21,6 +21,9 @@ from ..jit import kernel
 from .layout import P_B4INV, P_INV_THR, P_TMAX, S_DINV, S_FALLBACKS, S_SMV
 
 SM_DENOM_MIN = 1e-3
+MINIMUM_YAW_MARGIN = 0.15
+"""Headroom above full thrust given to yaw, as a fraction of ``T_max``: PX4's
+``ControlAllocationSequentialDesaturation::MINIMUM_YAW_MARGIN`` (0.15)."""
 
 
 @kernel
@@ -136,7 +139,7 @@ def allocate(S, P, mode, lam_diag, T_c, l, m, n, mix, u):
     _desaturate(u, mix[2], 0.0, Tmax, False)
     for i in range(4):
         u[i] += n * mix[3, i]
-    _desaturate(u, mix[3], 0.0, Tmax * 1.15, False)
+    _desaturate(u, mix[3], 0.0, Tmax * (1.0 + MINIMUM_YAW_MARGIN), False)
     _desaturate(u, mix[0], 0.0, Tmax, True)
     sat = 0
     for i in range(4):
@@ -149,6 +152,16 @@ def allocate(S, P, mode, lam_diag, T_c, l, m, n, mix, u):
             u[i] = Tmax
             sat = 1
     return sat
+
+
+# ------------------------------------------------------------ thrust curve
+# The one definition of the motor thrust curve ``T = T_max (f c² + (1-f) c)``
+# (PX4 ``THR_MDL_FAC``), scalar; :mod:`pmrac_mav.model.effectiveness` applies
+# these to arrays for the simulators.
+@kernel
+def thrust_curve(c, Tmax, f):
+    """``T = T_max (f c² + (1-f) c)`` for a command ``c`` already in [0, 1] (also valid on arrays)."""
+    return Tmax * (f * c * c + (1.0 - f) * c)
 
 
 @kernel

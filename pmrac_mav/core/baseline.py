@@ -14,9 +14,8 @@ from .layout import (
     P_VMAX_XY, P_VMAX_Z, P_WC_MAX, P_WFF_TAU, P_XIV_MAX, P_XIW_MAX,
     S_FC, S_FC_BL, S_QD, S_TILT_LIMITED, S_WC, S_WC_DOT, S_XIV, S_XIW,
 )
+from .constants import G
 from .mathk import bodyz_to_attitude, clamp, quat_mul
-
-G = 9.80665
 
 
 @kernel

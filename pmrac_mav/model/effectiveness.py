@@ -13,6 +13,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..config.vehicle import VehicleConfig
+from ..core.allocation import thrust_curve as _thrust_curve_kernel
+from ..core.allocation import thrust_to_command as _t2c_kernel
+
+# the kernels' Python source (same arithmetic as compiled): no dispatch or compile for array use
+_curve = _thrust_curve_kernel.py_func
+_t2c = _t2c_kernel.py_func
 
 
 def input_map(vehicle: VehicleConfig) -> np.ndarray:
@@ -211,15 +217,14 @@ def full_to_diagonal(V_M: np.ndarray) -> np.ndarray:
 
 
 def thrust_to_command(thrust_n: np.ndarray, thrust_max_n: float, factor: float) -> np.ndarray:
-    """Invert ``T = T_max (f c² + (1-f) c)`` for ``c ∈ [0, 1]`` (vectorised, offline use)."""
-    t = np.clip(np.asarray(thrust_n, dtype=float) / thrust_max_n, 0.0, 1.0)
-    if factor < 1e-9:
-        return t
-    b = 1.0 - factor
-    return np.clip((-b + np.sqrt(b * b + 4.0 * factor * t)) / (2.0 * factor), 0.0, 1.0)
+    """Invert the thrust curve for ``c ∈ [0, 1]``, element by element
+    (:func:`pmrac_mav.core.allocation.thrust_to_command`, the controller's kernel)."""
+    t = np.asarray(thrust_n, dtype=float)
+    tmax, f = float(thrust_max_n), float(factor)
+    return np.array([_t2c(float(x), tmax, f) for x in t.ravel()]).reshape(t.shape)
 
 
 def command_to_thrust(cmd: np.ndarray, thrust_max_n: float, factor: float) -> np.ndarray:
-    """``T = T_max (f c² + (1-f) c)`` with ``c`` clipped to [0, 1]."""
+    """The thrust curve (:func:`pmrac_mav.core.allocation.thrust_curve`) with ``c`` clipped to [0, 1]."""
     c = np.clip(np.asarray(cmd, dtype=float), 0.0, 1.0)
-    return thrust_max_n * (factor * c * c + (1.0 - factor) * c)
+    return _curve(c, thrust_max_n, factor)

@@ -34,6 +34,7 @@ from ..config.controller import ControllerConfig, load_controller_config
 from ..config.scenario import ScenarioConfig
 from ..controller import Controller
 from ..core import layout as L
+from ..core.constants import G
 from ..core.step import inner_step, outer_step
 from ..jit import kernel
 from ..model.trajectory import REF_SIZE, reference_at
@@ -64,7 +65,7 @@ class SimResult:
 
 
 def hover_thrust_n(vehicle) -> float:
-    return vehicle.mass_kg * 9.80665 / vehicle.n_rotors
+    return vehicle.mass_kg * G / vehicle.n_rotors
 
 
 @kernel
