@@ -42,6 +42,7 @@ from .commander import AUTO_RATE_HZ, Commander
 from .params import PARAM_SPECS, Params
 from .plant import advance
 from .rate_control import RATE_LOOP_HZ, RateController
+from .sensors import M_OMEGA
 from .streams import PREARM_CHECK, SENSORS, euler
 from .timeline import TimelinePlayer
 from .truth_log import TruthLog
@@ -270,7 +271,7 @@ class VehicleCore:
 
     def _rate_step(self, t: float) -> None:
         m, _ = self.sample()
-        self.set_motor_cmd(self.rate_controller.step(t, m[10:13], self.plant.on_ground))
+        self.set_motor_cmd(self.rate_controller.step(t, m[M_OMEGA:M_OMEGA + 3], self.plant.on_ground))
 
     # ------------------------------------------------------------------ motors
     def set_motor_cmd(self, cmd) -> None:

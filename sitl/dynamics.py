@@ -48,6 +48,7 @@ import math
 import numpy as np
 
 from pmrac_mav.core.constants import G
+from pmrac_mav.core.mathk import cross3, mat3T_vec, mat3_vec, mat34_vec, quat_to_rotation
 from pmrac_mav.jit import kernel
 
 # --- state layout --------------------------------------------------------------
@@ -61,15 +62,15 @@ RIGID_SIZE = 13
 """The first 13 entries (pos, vel, q, omega) are the RK4-integrated rigid body."""
 
 # --- parameter layout -----------------------------------------------------------
-P_MASS = 0  # kg
-P_J = 1  # 9, inertia (kg m²), row-major 3x3, FRD
-P_JINV = 10  # 9, inverse inertia, row-major
-P_DFV = 19  # 9, linear drag D_fv (N s/m), body frame, row-major
-P_DTW = 28  # 9, rotational damping D_tw (N m s/rad), row-major
-P_WM = 37  # 12, moment map W_M (3x4, row-major): column i = [-y_i, x_i, s_i kappa]
-P_TMAX = 49  # N, per-rotor max thrust
-P_TAU_M = 50  # s, motor time constant
-P_GROUND_Z = 51  # m, NED z of the ground plane
+PL_MASS = 0  # kg
+PL_J = 1  # 9, inertia (kg m²), row-major 3x3, FRD
+PL_JINV = 10  # 9, inverse inertia, row-major
+PL_DFV = 19  # 9, linear drag D_fv (N s/m), body frame, row-major
+PL_DTW = 28  # 9, rotational damping D_tw (N m s/rad), row-major
+PL_WM = 37  # 12, moment map W_M (3x4, row-major): column i = [-y_i, x_i, s_i kappa]
+PL_TMAX = 49  # N, per-rotor max thrust
+PL_TAU_M = 50  # s, motor time constant
+PL_GROUND_Z = 51  # m, NED z of the ground plane
 PARAM_SIZE = 52
 
 # --- work (scratch) layout ------------------------------------------------------
@@ -110,7 +111,7 @@ def moment_map(vehicle) -> np.ndarray:
 
 
 def plant_params(vehicle, ground_z_m: float = 0.0) -> np.ndarray:
-    """Flat parameter vector for the kernels (layout: the ``P_*`` constants).
+    """Flat parameter vector for the kernels (layout: the ``PL_*`` constants; the controller's own parameter vector is :mod:`pmrac_mav.core.layout`'s ``P_*``).
 
     Pure function of the vehicle; rebuild it (and copy it into the live array
     in place, ``prm[:] = plant_params(...)``) to change mass or inertia in flight.
@@ -121,15 +122,15 @@ def plant_params(vehicle, ground_z_m: float = 0.0) -> np.ndarray:
         raise ValueError(f"ground_z_m must be finite, got {ground_z_m!r}")
     J = vehicle.inertia
     prm = np.zeros(PARAM_SIZE, dtype=float)
-    prm[P_MASS] = vehicle.mass_kg
-    prm[P_J:P_J + 9] = J.ravel()
-    prm[P_JINV:P_JINV + 9] = np.linalg.inv(J).ravel()
-    prm[P_DFV:P_DFV + 9] = vehicle.drag_lin.ravel()
-    prm[P_DTW:P_DTW + 9] = vehicle.drag_rot.ravel()
-    prm[P_WM:P_WM + 12] = moment_map(vehicle).ravel()
-    prm[P_TMAX] = vehicle.thrust_max_n
-    prm[P_TAU_M] = vehicle.motor_tau_s
-    prm[P_GROUND_Z] = ground_z_m
+    prm[PL_MASS] = vehicle.mass_kg
+    prm[PL_J:PL_J + 9] = J.ravel()
+    prm[PL_JINV:PL_JINV + 9] = np.linalg.inv(J).ravel()
+    prm[PL_DFV:PL_DFV + 9] = vehicle.drag_lin.ravel()
+    prm[PL_DTW:PL_DTW + 9] = vehicle.drag_rot.ravel()
+    prm[PL_WM:PL_WM + 12] = moment_map(vehicle).ravel()
+    prm[PL_TMAX] = vehicle.thrust_max_n
+    prm[PL_TAU_M] = vehicle.motor_tau_s
+    prm[PL_GROUND_Z] = ground_z_m
     return prm
 
 
@@ -183,19 +184,7 @@ def _deriv(s, so, tm, to, lam, wind, fext, text, prm, out, oo):
 
     # rotation from the normalised quaternion (stage quaternions drift slightly off unit)
     inv = 1.0 / math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
-    a = qw * inv
-    b = qx * inv
-    c = qy * inv
-    d = qz * inv
-    r00 = 1.0 - 2.0 * (c * c + d * d)
-    r01 = 2.0 * (b * c - a * d)
-    r02 = 2.0 * (b * d + a * c)
-    r10 = 2.0 * (b * c + a * d)
-    r11 = 1.0 - 2.0 * (b * b + d * d)
-    r12 = 2.0 * (c * d - a * b)
-    r20 = 2.0 * (b * d - a * c)
-    r21 = 2.0 * (c * d + a * b)
-    r22 = 1.0 - 2.0 * (b * b + c * c)
+    R = quat_to_rotation(qw * inv, qx * inv, qy * inv, qz * inv)
 
     # applied thrust T_act,i = lam_i T_m,i
     t0 = lam[0] * tm[to]
@@ -205,23 +194,14 @@ def _deriv(s, so, tm, to, lam, wind, fext, text, prm, out, oo):
     tsum = t0 + t1 + t2 + t3
 
     # drag on the air-relative velocity, in the body frame: D_fv Rᵀ (v - w)
-    ax = vx - wind[0]
-    ay = vy - wind[1]
-    az = vz - wind[2]
-    ub = r00 * ax + r10 * ay + r20 * az
-    vb = r01 * ax + r11 * ay + r21 * az
-    wb = r02 * ax + r12 * ay + r22 * az
-    dbx = prm[P_DFV] * ub + prm[P_DFV + 1] * vb + prm[P_DFV + 2] * wb
-    dby = prm[P_DFV + 3] * ub + prm[P_DFV + 4] * vb + prm[P_DFV + 5] * wb
-    dbz = prm[P_DFV + 6] * ub + prm[P_DFV + 7] * vb + prm[P_DFV + 8] * wb
-    # body force except gravity: -drag - tsum e3
-    fbx = -dbx
-    fby = -dby
-    fbz = -dbz - tsum
-    fn = r00 * fbx + r01 * fby + r02 * fbz + fext[0]
-    fe = r10 * fbx + r11 * fby + r12 * fbz + fext[1]
-    fd = r20 * fbx + r21 * fby + r22 * fbz + fext[2]
-    im = 1.0 / prm[P_MASS]
+    ub, vb, wb = mat3T_vec(R, 0, vx - wind[0], vy - wind[1], vz - wind[2])
+    dbx, dby, dbz = mat3_vec(prm, PL_DFV, ub, vb, wb)
+    # body force except gravity, -drag - tsum e3, in NED
+    fn, fe, fd = mat3_vec(R, 0, -dbx, -dby, -dbz - tsum)
+    fn += fext[0]
+    fe += fext[1]
+    fd += fext[2]
+    im = 1.0 / prm[PL_MASS]
 
     out[oo] = vx
     out[oo + 1] = vy
@@ -237,21 +217,14 @@ def _deriv(s, so, tm, to, lam, wind, fext, text, prm, out, oo):
     out[oo + 9] = 0.5 * (qw * r + qx * q - qy * p)
 
     # J w_dot = -w × J w - D_tw w + W_M T_act + tau_ext
-    jx = prm[P_J] * p + prm[P_J + 1] * q + prm[P_J + 2] * r
-    jy = prm[P_J + 3] * p + prm[P_J + 4] * q + prm[P_J + 5] * r
-    jz = prm[P_J + 6] * p + prm[P_J + 7] * q + prm[P_J + 8] * r
-    mx = (prm[P_WM] * t0 + prm[P_WM + 1] * t1 + prm[P_WM + 2] * t2 + prm[P_WM + 3] * t3
-          - (q * jz - r * jy)
-          - (prm[P_DTW] * p + prm[P_DTW + 1] * q + prm[P_DTW + 2] * r) + text[0])
-    my = (prm[P_WM + 4] * t0 + prm[P_WM + 5] * t1 + prm[P_WM + 6] * t2 + prm[P_WM + 7] * t3
-          - (r * jx - p * jz)
-          - (prm[P_DTW + 3] * p + prm[P_DTW + 4] * q + prm[P_DTW + 5] * r) + text[1])
-    mz = (prm[P_WM + 8] * t0 + prm[P_WM + 9] * t1 + prm[P_WM + 10] * t2 + prm[P_WM + 11] * t3
-          - (p * jy - q * jx)
-          - (prm[P_DTW + 6] * p + prm[P_DTW + 7] * q + prm[P_DTW + 8] * r) + text[2])
-    out[oo + 10] = prm[P_JINV] * mx + prm[P_JINV + 1] * my + prm[P_JINV + 2] * mz
-    out[oo + 11] = prm[P_JINV + 3] * mx + prm[P_JINV + 4] * my + prm[P_JINV + 5] * mz
-    out[oo + 12] = prm[P_JINV + 6] * mx + prm[P_JINV + 7] * my + prm[P_JINV + 8] * mz
+    jx, jy, jz = mat3_vec(prm, PL_J, p, q, r)
+    gx, gy, gz = cross3(p, q, r, jx, jy, jz)
+    tx, ty, tz = mat34_vec(prm, PL_WM, t0, t1, t2, t3)
+    dx, dy, dz = mat3_vec(prm, PL_DTW, p, q, r)
+    wx, wy, wz = mat3_vec(prm, PL_JINV, tx - gx - dx + text[0], ty - gy - dy + text[1], tz - gz - dz + text[2])
+    out[oo + 10] = wx
+    out[oo + 11] = wy
+    out[oo + 12] = wz
 
 
 @kernel
@@ -267,8 +240,8 @@ def rk4_step(x, cmd_thrust_n, lam, wind_ned, force_ext_ned, torque_ext_frd, prm,
     Returns 1 if the vehicle touches the ground after the step, else 0
     (see the module docstring for the ground model).
     """
-    tmax = prm[P_TMAX]
-    tau = prm[P_TAU_M]
+    tmax = prm[PL_TMAX]
+    tau = prm[PL_TAU_M]
     if tau > 0.0:
         e_half = math.exp(-0.5 * dt / tau)
     else:
@@ -320,7 +293,7 @@ def rk4_step(x, cmd_thrust_n, lam, wind_ned, force_ext_ned, torque_ext_frd, prm,
     # ground contact
     work[W_IMPACT] = 0.0
     work[W_RESTING] = 0.0
-    gz = prm[P_GROUND_Z]
+    gz = prm[PL_GROUND_Z]
     if x[X_POS + 2] >= gz:
         x[X_POS + 2] = gz
         if x[X_VEL + 2] > 0.0:
@@ -352,42 +325,24 @@ def specific_force_frd(x, lam, wind_ned, force_ext_ned, prm, resting, out3):
     ``resting != 0`` (``work[W_RESTING]`` after a step): the ground holds the
     vehicle still, so the reading is ``-g Rᵀ e3``.
     """
-    qw = x[X_Q]
-    qx = x[X_Q + 1]
-    qy = x[X_Q + 2]
-    qz = x[X_Q + 3]
-    r00 = 1.0 - 2.0 * (qy * qy + qz * qz)
-    r01 = 2.0 * (qx * qy - qw * qz)
-    r02 = 2.0 * (qx * qz + qw * qy)
-    r10 = 2.0 * (qx * qy + qw * qz)
-    r11 = 1.0 - 2.0 * (qx * qx + qz * qz)
-    r12 = 2.0 * (qy * qz - qw * qx)
-    r20 = 2.0 * (qx * qz - qw * qy)
-    r21 = 2.0 * (qy * qz + qw * qx)
-    r22 = 1.0 - 2.0 * (qx * qx + qy * qy)
+    R = quat_to_rotation(x[X_Q], x[X_Q + 1], x[X_Q + 2], x[X_Q + 3])
     if resting != 0:
-        out3[0] = -G * r20
-        out3[1] = -G * r21
-        out3[2] = -G * r22
+        out3[0] = -G * R[6]
+        out3[1] = -G * R[7]
+        out3[2] = -G * R[8]
         return
-    ax = x[X_VEL] - wind_ned[0]
-    ay = x[X_VEL + 1] - wind_ned[1]
-    az = x[X_VEL + 2] - wind_ned[2]
-    ub = r00 * ax + r10 * ay + r20 * az
-    vb = r01 * ax + r11 * ay + r21 * az
-    wb = r02 * ax + r12 * ay + r22 * az
+    ub, vb, wb = mat3T_vec(R, 0, x[X_VEL] - wind_ned[0], x[X_VEL + 1] - wind_ned[1], x[X_VEL + 2] - wind_ned[2])
+    d0, d1, d2 = mat3_vec(prm, PL_DFV, ub, vb, wb)
     tsum = (lam[0] * x[X_MOTOR] + lam[1] * x[X_MOTOR + 1] + lam[2] * x[X_MOTOR + 2]
             + lam[3] * x[X_MOTOR + 3])
     f0 = force_ext_ned[0]
     f1 = force_ext_ned[1]
     f2 = force_ext_ned[2]
-    im = 1.0 / prm[P_MASS]
-    out3[0] = im * (-(prm[P_DFV] * ub + prm[P_DFV + 1] * vb + prm[P_DFV + 2] * wb)
-                    + r00 * f0 + r10 * f1 + r20 * f2)
-    out3[1] = im * (-(prm[P_DFV + 3] * ub + prm[P_DFV + 4] * vb + prm[P_DFV + 5] * wb)
-                    + r01 * f0 + r11 * f1 + r21 * f2)
-    out3[2] = im * (-(prm[P_DFV + 6] * ub + prm[P_DFV + 7] * vb + prm[P_DFV + 8] * wb) - tsum
-                    + r02 * f0 + r12 * f1 + r22 * f2)
+    im = 1.0 / prm[PL_MASS]
+    # (-D_fv Rᵀ(v - w) - Σ T e3 + Rᵀ f_ext) / m
+    out3[0] = im * (-d0 + R[0] * f0 + R[3] * f1 + R[6] * f2)
+    out3[1] = im * (-d1 + R[1] * f0 + R[4] * f1 + R[7] * f2)
+    out3[2] = im * (-d2 - tsum + R[2] * f0 + R[5] * f1 + R[8] * f2)
 
 
 @kernel

@@ -20,7 +20,7 @@ from pmrac_mav.core.constants import G
 from pmrac_mav.jit import kernel
 
 from .dynamics import (
-    CRASH_REASONS, P_GROUND_Z, STATE_SIZE, W_IMPACT, W_IMPACT_MAX, W_RESTING, X_MOTOR, X_POS, X_Q,
+    CRASH_REASONS, PL_GROUND_Z, STATE_SIZE, W_IMPACT, W_IMPACT_MAX, W_RESTING, X_MOTOR, X_POS, X_Q,
     crash_check, make_state, new_work, plant_params, quat_from_yaw, rk4_step,
     specific_force_frd,
 )
@@ -315,7 +315,7 @@ class Plant:
                 raise ValueError(f"inertia must be > 0 kg m^2, got {j.tolist()}")
             changes["inertia_kg_m2"] = tuple(float(v) for v in j)
         self.vehicle = self.vehicle.with_changes(**changes)
-        self.prm[:] = plant_params(self.vehicle, self.prm[P_GROUND_Z])
+        self.prm[:] = plant_params(self.vehicle, self.prm[PL_GROUND_Z])
 
     # --- crash -----------------------------------------------------------------------
     def check_crash(self, pos_ref_ned=None, *, max_tilt_rad: float = DEFAULT_MAX_TILT_RAD,

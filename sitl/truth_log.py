@@ -7,10 +7,10 @@ from pathlib import Path
 
 import numpy as np
 
+from pmrac_mav.sim.log import NED, ROTORS
+
 from .streams import euler
 
-NED = ("n", "e", "d")
-ROTORS = ("1", "2", "3", "4")
 TRUTH_LOG_COLUMNS = (["t_s", "armed", "mode"] + [f"pos_{a}" for a in NED] + [f"vel_{a}" for a in NED]
                      + ["roll", "pitch", "yaw", "qw", "qx", "qy", "qz", "omega_x", "omega_y", "omega_z"]
                      + [f"lambda_true_{i}" for i in ROTORS] + [f"motor_cmd_{i}" for i in ROTORS]

@@ -147,7 +147,7 @@ def test_compiled_closed_loop_equals_interpreted_source(tmp_path):
         env = dict(os.environ, PMRAC_NO_JIT=mode)
         subprocess.run([sys.executable, "-m", "pmrac_mav.cli", "sim", str(sc), "--duration", "1.0",
                         "--log", str(log)], check=True, env=env, timeout=600, capture_output=True)
-        logs[mode] = FlightLog.load(log).data
-    assert logs["0"].shape == logs["1"].shape
-    np.testing.assert_allclose(logs["0"], logs["1"], rtol=1e-9, atol=1e-9)
-    assert logs["0"][-1, 23] == 0.6  # the fault was applied (lambda_true_3)
+        logs[mode] = FlightLog.load(log)
+    assert logs["0"].data.shape == logs["1"].data.shape
+    np.testing.assert_allclose(logs["0"].data, logs["1"].data, rtol=1e-9, atol=1e-9)
+    assert logs["0"].col("lambda_true_3")[-1] == 0.6  # the fault was applied

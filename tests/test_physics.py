@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from sitl.dynamics import (
-    CRASH_REASONS, G, P_DFV, P_DTW, P_GROUND_Z, P_J, P_JINV, P_MASS, P_TAU_M, P_TMAX, P_WM,
+    CRASH_REASONS, G, PL_DFV, PL_DTW, PL_GROUND_Z, PL_J, PL_JINV, PL_MASS, PL_TAU_M, PL_TMAX, PL_WM,
     PARAM_SIZE, STATE_SIZE, W_IMPACT, X_MOTOR, X_OMEGA, X_POS, X_Q, X_VEL, crash_check, make_state,
     moment_map, new_work, plant_params, rk4_step, rotation_ned_frd, specific_force_frd,
 )
@@ -48,13 +48,13 @@ def test_moment_map_known_answer(vehicle):
     np.testing.assert_allclose(moment_map(vehicle), expected, atol=1e-15)
     prm = plant_params(vehicle, ground_z_m=-3.0)
     assert prm.shape == (PARAM_SIZE,) and prm.dtype == np.float64
-    np.testing.assert_allclose(prm[P_WM:P_WM + 12].reshape(3, 4), expected, atol=1e-15)
-    assert prm[P_MASS] == 1.0 and prm[P_TMAX] == 5.0 and prm[P_TAU_M] == 0.05
-    assert prm[P_GROUND_Z] == -3.0
-    J = prm[P_J:P_J + 9].reshape(3, 3)
-    np.testing.assert_allclose(J @ prm[P_JINV:P_JINV + 9].reshape(3, 3), np.eye(3), atol=1e-12)
-    np.testing.assert_allclose(np.diag(prm[P_DFV:P_DFV + 9].reshape(3, 3)), [1, 1, 1])
-    np.testing.assert_allclose(np.diag(prm[P_DTW:P_DTW + 9].reshape(3, 3)), [0.025] * 3)
+    np.testing.assert_allclose(prm[PL_WM:PL_WM + 12].reshape(3, 4), expected, atol=1e-15)
+    assert prm[PL_MASS] == 1.0 and prm[PL_TMAX] == 5.0 and prm[PL_TAU_M] == 0.05
+    assert prm[PL_GROUND_Z] == -3.0
+    J = prm[PL_J:PL_J + 9].reshape(3, 3)
+    np.testing.assert_allclose(J @ prm[PL_JINV:PL_JINV + 9].reshape(3, 3), np.eye(3), atol=1e-12)
+    np.testing.assert_allclose(np.diag(prm[PL_DFV:PL_DFV + 9].reshape(3, 3)), [1, 1, 1])
+    np.testing.assert_allclose(np.diag(prm[PL_DTW:PL_DTW + 9].reshape(3, 3)), [0.025] * 3)
 
 
 def test_rotation_convention():

@@ -28,6 +28,7 @@ import math
 
 from ..jit import kernel
 from .constants import G
+from .mathk import cross3, mat3T_vec, mat3_vec, mat34T_vec, mat34_vec, mat4T_vec, mat4_vec
 from .layout import (
     P_AP_MAX_ATT, P_AP_MAX_POS, P_BL, P_BLINV, P_D_MAX_ATT, P_D_MAX_POS, P_DFV, P_DM, P_DTW,
     P_D_LEAK_D, P_DZ_ATT, P_DZ_POS, P_EMOD, P_F2D, P_G_AP_ATT, P_G_AP_POS, P_G_D_ATT, P_G_D_POS,
@@ -156,29 +157,23 @@ def clip_lambda(lam, P):
             lam[i] = hi
 
 
+@kernel
+def set_lmm_sym(S, P, lam):
+    """``λ̂_MM = B_Λ λ̂`` (22): the symmetric attitude estimate of a per-rotor ``λ̂``."""
+    lmm = mat4_vec(P, P_BL, lam)
+    for k in range(4):
+        S[S_LMM_SYM + k] = lmm[k]
+
+
 # --------------------------------------------------------------- attitude (3.5)
 @kernel
 def torque_hat(S, P, param, s):
     """Estimated applied torque ``W_M Λ̂ s`` for the attitude parametrisation in use."""
     if param == PARAM_FULL:
         # U_Mr diag(D_M) Λ̂_MM V_Mᵀ s
-        c0 = 0.0
-        c1 = 0.0
-        c2 = 0.0
-        c3 = 0.0
-        for i in range(4):
-            c0 += P[P_VM + 4 * i] * s[i]
-            c1 += P[P_VM + 4 * i + 1] * s[i]
-            c2 += P[P_VM + 4 * i + 2] * s[i]
-            c3 += P[P_VM + 4 * i + 3] * s[i]
-        r0 = P[P_DM] * (S[S_LMM_FULL] * c0 + S[S_LMM_FULL + 1] * c1 + S[S_LMM_FULL + 2] * c2 + S[S_LMM_FULL + 3] * c3)
-        r1 = P[P_DM + 1] * (S[S_LMM_FULL + 4] * c0 + S[S_LMM_FULL + 5] * c1 + S[S_LMM_FULL + 6] * c2 + S[S_LMM_FULL + 7] * c3)
-        r2 = P[P_DM + 2] * (S[S_LMM_FULL + 8] * c0 + S[S_LMM_FULL + 9] * c1 + S[S_LMM_FULL + 10] * c2 + S[S_LMM_FULL + 11] * c3)
-        return (
-            P[P_UMR] * r0 + P[P_UMR + 1] * r1 + P[P_UMR + 2] * r2,
-            P[P_UMR + 3] * r0 + P[P_UMR + 4] * r1 + P[P_UMR + 5] * r2,
-            P[P_UMR + 6] * r0 + P[P_UMR + 7] * r1 + P[P_UMR + 8] * r2,
-        )
+        c0, c1, c2, c3 = mat4T_vec(P, P_VM, s)
+        l0, l1, l2 = mat34_vec(S, S_LMM_FULL, c0, c1, c2, c3)
+        return mat3_vec(P, P_UMR, P[P_DM] * l0, P[P_DM + 1] * l1, P[P_DM + 2] * l2)
     t0 = 0.0
     t1 = 0.0
     t2 = 0.0
@@ -216,46 +211,36 @@ def attitude_predictor(S, P, param, wx, wy, wz, s_avg, dt, adapt):
         S[S_E_ATT + 1] = 0.0
         S[S_E_ATT + 2] = 0.0
         return
-    # forcing over the interval, from the state at its start (S_W_PREV)
-    px = S[S_W_PREV]
-    py = S[S_W_PREV + 1]
-    pz = S[S_W_PREV + 2]
+    # forcing over the interval, from the rate at its start (S_W_PREV)
+    w0 = S[S_W_PREV]
+    w1 = S[S_W_PREV + 1]
+    w2 = S[S_W_PREV + 2]
     th0, th1, th2 = torque_hat(S, P, param, s_avg)
-    jw0 = P[P_J] * px + P[P_J + 1] * py + P[P_J + 2] * pz
-    jw1 = P[P_J + 3] * px + P[P_J + 4] * py + P[P_J + 5] * pz
-    jw2 = P[P_J + 6] * px + P[P_J + 7] * py + P[P_J + 8] * pz
+    jw0, jw1, jw2 = mat3_vec(P, P_J, w0, w1, w2)
+    c0, c1, c2 = cross3(w0, w1, w2, jw0, jw1, jw2)
     # total torque: τ̂ + diag(w)θ_Ap + θ_d - D_tw w - w × J w
-    m0 = th0 + px * S[S_TH_AP_ATT] + S[S_TH_D_ATT] - P[P_DTW] * px - (py * jw2 - pz * jw1)
-    m1 = th1 + py * S[S_TH_AP_ATT + 1] + S[S_TH_D_ATT + 1] - P[P_DTW + 1] * py - (pz * jw0 - px * jw2)
-    m2 = th2 + pz * S[S_TH_AP_ATT + 2] + S[S_TH_D_ATT + 2] - P[P_DTW + 2] * pz - (px * jw1 - py * jw0)
-    F0 = P[P_JINV] * m0 + P[P_JINV + 1] * m1 + P[P_JINV + 2] * m2
-    F1 = P[P_JINV + 3] * m0 + P[P_JINV + 4] * m1 + P[P_JINV + 5] * m2
-    F2 = P[P_JINV + 6] * m0 + P[P_JINV + 7] * m1 + P[P_JINV + 8] * m2
+    m0 = th0 + w0 * S[S_TH_AP_ATT] + S[S_TH_D_ATT] - P[P_DTW] * w0 - c0
+    m1 = th1 + w1 * S[S_TH_AP_ATT + 1] + S[S_TH_D_ATT + 1] - P[P_DTW + 1] * w1 - c1
+    m2 = th2 + w2 * S[S_TH_AP_ATT + 2] + S[S_TH_D_ATT + 2] - P[P_DTW + 2] * w2 - c2
+    F0, F1, F2 = mat3_vec(P, P_JINV, m0, m1, m2)
     en = predictor_error(S, P, S_W_HAT, S_W_PREV, P_KPRED_ATT, S_E_ATT, F0, F1, F2, wx, wy, wz, dt)
     if en <= P[P_DZ_ATT]:
         return
-    e0 = S[S_E_ATT]
-    e1 = S[S_E_ATT + 1]
-    e2 = S[S_E_ATT + 2]
     # Bᵀ e = J⁻¹ e (J symmetric)
-    b0 = P[P_JINV] * e0 + P[P_JINV + 1] * e1 + P[P_JINV + 2] * e2
-    b1 = P[P_JINV + 3] * e0 + P[P_JINV + 4] * e1 + P[P_JINV + 5] * e2
-    b2 = P[P_JINV + 6] * e0 + P[P_JINV + 7] * e1 + P[P_JINV + 8] * e2
-    update_theta(S, S_TH_AP_ATT, px * b0, py * b1, pz * b2, P, P_G_AP_ATT, P[P_AP_MAX_ATT], en, dt)
+    b0, b1, b2 = mat3_vec(P, P_JINV, S[S_E_ATT], S[S_E_ATT + 1], S[S_E_ATT + 2])
+    update_theta(S, S_TH_AP_ATT, w0 * b0, w1 * b1, w2 * b2, P, P_G_AP_ATT, P[P_AP_MAX_ATT], en, dt)
     update_theta(S, S_TH_D_ATT, b0, b1, b2, P, P_G_D_ATT, P[P_D_MAX_ATT], en, dt)
     gl = P[P_G_L_ATT]
     if gl <= 0.0:
         return
     lam = S[S_LAM_ATT:S_LAM_ATT + 4]
     if param == PARAM_FULL:
-        r0 = P[P_UMR] * b0 + P[P_UMR + 3] * b1 + P[P_UMR + 6] * b2
-        r1 = P[P_UMR + 1] * b0 + P[P_UMR + 4] * b1 + P[P_UMR + 7] * b2
-        r2 = P[P_UMR + 2] * b0 + P[P_UMR + 5] * b1 + P[P_UMR + 8] * b2
+        # Λ̂_MM' = Γ_Λ D_M U_Mrᵀ J⁻¹ e sᵀ V_M, clipped to its box
+        r0, r1, r2 = mat3T_vec(P, P_UMR, b0, b1, b2)
         gj = (P[P_DM] * r0, P[P_DM + 1] * r1, P[P_DM + 2] * r2)
+        cs = mat4T_vec(P, P_VM, s_avg)
         for k in range(4):
-            ck = 0.0
-            for i in range(4):
-                ck += P[P_VM + 4 * i + k] * s_avg[i]
+            ck = cs[k]
             for j in range(3):
                 idx = 4 * j + k
                 v = S[S_LMM_FULL + idx] + dt * gl * gj[j] * ck
@@ -273,30 +258,18 @@ def attitude_predictor(S, P, param, wx, wy, wz, s_avg, dt, adapt):
         clip_lambda(lam, P)
         return
     # g_i = s_i (W_Mᵀ J⁻¹ e)_i
-    g = (
-        s_avg[0] * (P[P_WM] * b0 + P[P_WM + 4] * b1 + P[P_WM + 8] * b2),
-        s_avg[1] * (P[P_WM + 1] * b0 + P[P_WM + 5] * b1 + P[P_WM + 9] * b2),
-        s_avg[2] * (P[P_WM + 2] * b0 + P[P_WM + 6] * b1 + P[P_WM + 10] * b2),
-        s_avg[3] * (P[P_WM + 3] * b0 + P[P_WM + 7] * b1 + P[P_WM + 11] * b2),
-    )
+    a0, a1, a2, a3 = mat34T_vec(P, P_WM, b0, b1, b2)
+    g = (s_avg[0] * a0, s_avg[1] * a1, s_avg[2] * a2, s_avg[3] * a3)
     if param == PARAM_SYMMETRIC:
         # λ̂_MM += dt Γ B_Λ⁻ᵀ g ; λ̂ = B_Λ⁻¹ λ̂_MM ; saturate in rotor space ; λ̂_MM = B_Λ λ̂
+        dm = mat4T_vec(P, P_BLINV, g)
         for k in range(4):
-            acc = 0.0
-            for i in range(4):
-                acc += P[P_BLINV + 4 * i + k] * g[i]  # (B_Λ⁻¹)ᵀ[k, i] = B_Λ⁻¹[i, k]
-            S[S_LMM_SYM + k] += dt * gl * acc
+            S[S_LMM_SYM + k] += dt * gl * dm[k]
+        lam_new = mat4_vec(P, P_BLINV, S[S_LMM_SYM:S_LMM_SYM + 4])
         for i in range(4):
-            acc = 0.0
-            for k in range(4):
-                acc += P[P_BLINV + 4 * i + k] * S[S_LMM_SYM + k]
-            lam[i] = acc
+            lam[i] = lam_new[i]
         clip_lambda(lam, P)
-        for k in range(4):
-            acc = 0.0
-            for i in range(4):
-                acc += P[P_BL + 4 * k + i] * lam[i]
-            S[S_LMM_SYM + k] = acc
+        set_lmm_sym(S, P, lam)
         return
     for i in range(4):
         lam[i] += dt * gl * g[i]
@@ -307,17 +280,13 @@ def attitude_predictor(S, P, param, wx, wy, wz, s_avg, dt, adapt):
 def thrust_channel_to_rotors(S, P):
     """``λ̂_p = 2 V_M Λ̂_TTᵀ``, saturated in rotor space, and ``Λ̂_TT = ½ V_Mᵀ λ̂_p`` back."""
     lam = S[S_LAM_POS:S_LAM_POS + 4]
+    lam_p = mat4_vec(P, P_VM, S[S_LTT:S_LTT + 4])
     for i in range(4):
-        acc = 0.0
-        for k in range(4):
-            acc += P[P_VM + 4 * i + k] * S[S_LTT + k]
-        lam[i] = 2.0 * acc
+        lam[i] = 2.0 * lam_p[i]
     clip_lambda(lam, P)
+    ltt = mat4T_vec(P, P_VM, lam)
     for k in range(4):
-        acc = 0.0
-        for i in range(4):
-            acc += P[P_VM + 4 * i + k] * lam[i]
-        S[S_LTT + k] = 0.5 * acc
+        S[S_LTT + k] = 0.5 * ltt[k]
 
 
 @kernel
@@ -360,11 +329,7 @@ def combine_hierarchical(S, P, param):
     for i in range(4):
         S[S_LAM_ATT + i] = lam[i]
     if param == PARAM_SYMMETRIC:
-        for k in range(4):
-            acc = 0.0
-            for i in range(4):
-                acc += P[P_BL + 4 * k + i] * lam[i]
-            S[S_LMM_SYM + k] = acc
+        set_lmm_sym(S, P, lam)
     elif param == PARAM_FULL:
         # keep the 12-parameter estimate, shift its mean entries (the diagonal of Λ_MM)
         for j in range(3):
@@ -403,9 +368,10 @@ def position_predictor(S, P, unified, vx, vy, vz, dt, adapt):
         S[S_E_POS + 2] = 0.0
         return
     m = P[P_MASS]
-    px = S[S_V_PREV]
-    py = S[S_V_PREV + 1]
-    pz = S[S_V_PREV + 2]
+    # forcing over the interval, from the velocity at its start (S_V_PREV)
+    v0 = S[S_V_PREV]
+    v1 = S[S_V_PREV + 1]
+    v2 = S[S_V_PREV + 2]
     # per-rotor collective effectiveness used by the force estimate
     lam = S[S_LAM_ATT:S_LAM_ATT + 4] if unified else S[S_LAM_POS:S_LAM_POS + 4]
     f0 = 0.0
@@ -415,16 +381,16 @@ def position_predictor(S, P, unified, vx, vy, vz, dt, adapt):
         f0 += S[S_N_PREV + i] * lam[i]
         f1 += S[S_N_PREV + 4 + i] * lam[i]
         f2 += S[S_N_PREV + 8 + i] * lam[i]
-    F0 = (f0 + px * S[S_TH_AP_POS] + S[S_TH_D_POS] - P[P_DFV] * px) / m
-    F1 = (f1 + py * S[S_TH_AP_POS + 1] + S[S_TH_D_POS + 1] - P[P_DFV + 1] * py) / m
-    F2 = (f2 + pz * S[S_TH_AP_POS + 2] + S[S_TH_D_POS + 2] - P[P_DFV + 2] * pz) / m + G
+    F0 = (f0 + v0 * S[S_TH_AP_POS] + S[S_TH_D_POS] - P[P_DFV] * v0) / m
+    F1 = (f1 + v1 * S[S_TH_AP_POS + 1] + S[S_TH_D_POS + 1] - P[P_DFV + 1] * v1) / m
+    F2 = (f2 + v2 * S[S_TH_AP_POS + 2] + S[S_TH_D_POS + 2] - P[P_DFV + 2] * v2) / m + G
     en = predictor_error(S, P, S_V_HAT, S_V_PREV, P_KPRED_POS, S_E_POS, F0, F1, F2, vx, vy, vz, dt)
     if en <= P[P_DZ_POS]:
         return
     b0 = S[S_E_POS] / m
     b1 = S[S_E_POS + 1] / m
     b2 = S[S_E_POS + 2] / m
-    update_theta(S, S_TH_AP_POS, px * b0, py * b1, pz * b2, P, P_G_AP_POS, P[P_AP_MAX_POS], en, dt)
+    update_theta(S, S_TH_AP_POS, v0 * b0, v1 * b1, v2 * b2, P, P_G_AP_POS, P[P_AP_MAX_POS], en, dt)
     update_theta(S, S_TH_D_POS, b0, b1, b2, P, P_G_D_POS, P[P_D_MAX_POS], en, dt)
     # In hover a vertical force and a collective effectiveness change are the
     # same thing (the null direction of the thrust channel).  θ̂_d,D leaks to
@@ -440,21 +406,14 @@ def position_predictor(S, P, unified, vx, vy, vz, dt, adapt):
     b0 *= P[P_LAM_HORIZ]
     b1 *= P[P_LAM_HORIZ]
     # Nᵀ e / m  (per rotor)
-    g = (
-        S[S_N_PREV] * b0 + S[S_N_PREV + 4] * b1 + S[S_N_PREV + 8] * b2,
-        S[S_N_PREV + 1] * b0 + S[S_N_PREV + 5] * b1 + S[S_N_PREV + 9] * b2,
-        S[S_N_PREV + 2] * b0 + S[S_N_PREV + 6] * b1 + S[S_N_PREV + 10] * b2,
-        S[S_N_PREV + 3] * b0 + S[S_N_PREV + 7] * b1 + S[S_N_PREV + 11] * b2,
-    )
+    g = mat34T_vec(S, S_N_PREV, b0, b1, b2)
     if unified:
         for i in range(4):
             lam[i] += dt * gl * g[i]
         clip_lambda(lam, P)
         return
     # Λ̂_TT += dt Γ_T 2 V_Mᵀ g ; λ̂_p = 2 V_M Λ̂_TTᵀ ; saturate ; back
+    dltt = mat4T_vec(P, P_VM, g)
     for k in range(4):
-        acc = 0.0
-        for i in range(4):
-            acc += P[P_VM + 4 * i + k] * g[i]
-        S[S_LTT + k] += dt * gl * 2.0 * acc
+        S[S_LTT + k] += dt * gl * 2.0 * dltt[k]
     thrust_channel_to_rotors(S, P)

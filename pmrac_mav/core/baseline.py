@@ -11,15 +11,15 @@ import math
 from ..jit import kernel
 from .layout import (
     P_FMAX, P_FMIN, P_J, P_KATT, P_KIV, P_KIW, P_KP, P_KV, P_KW, P_MASS, P_TILT_MAX,
-    P_VMAX_XY, P_VMAX_Z, P_WC_MAX, P_WFF_TAU, P_XIV_MAX, P_XIW_MAX,
+    P_VMAX_XY, P_VMAX_Z, P_WC_MAX, P_WFF_TAU, P_XIV_MAX, P_XIW_MAX, REF_ACC, REF_POS, REF_VEL,
     S_FC, S_FC_BL, S_QD, S_TILT_LIMITED, S_WC, S_WC_DOT, S_XIV, S_XIW,
 )
 from .constants import G
-from .mathk import bodyz_to_attitude, clamp, quat_mul
+from .mathk import bodyz_to_attitude, clamp, cross3, mat3_vec, quat_mul
 
 
 @kernel
-def position_loop(S, P, px, py, pz, vx, vy, vz, ref, dt, integrate):
+def position_loop(S, P, p0, p1, p2, v0, v1, v2, ref, dt, integrate):
     """Thesis (14): baseline force request ``f_c,bl`` (NED, N) into ``S[S_FC_BL]``.
 
     ``v_c = -sat_vmax(K_p (p - p_d)) + v_d``, ``ẋ_iv = v - v_c`` (clamped),
@@ -30,28 +30,25 @@ def position_loop(S, P, px, py, pz, vx, vy, vz, ref, dt, integrate):
     (see :func:`limit_force`).
     """
     m = P[P_MASS]
-    cx = -P[P_KP] * (px - ref[0])
-    cy = -P[P_KP + 1] * (py - ref[1])
-    cz = -P[P_KP + 2] * (pz - ref[2])
+    cx = -P[P_KP] * (p0 - ref[REF_POS])
+    cy = -P[P_KP + 1] * (p1 - ref[REF_POS + 1])
+    cz = -P[P_KP + 2] * (p2 - ref[REF_POS + 2])
     h = math.sqrt(cx * cx + cy * cy)
     vmax = P[P_VMAX_XY]
     if h > vmax:
         cx *= vmax / h
         cy *= vmax / h
     cz = clamp(cz, -P[P_VMAX_Z], P[P_VMAX_Z])
-    vcx = cx + ref[3]
-    vcy = cy + ref[4]
-    vcz = cz + ref[5]
-    ex = vx - vcx
-    ey = vy - vcy
-    ez = vz - vcz
+    ex = v0 - (cx + ref[REF_VEL])
+    ey = v1 - (cy + ref[REF_VEL + 1])
+    ez = v2 - (cz + ref[REF_VEL + 2])
     if integrate:
         S[S_XIV] = clamp(S[S_XIV] + ex * dt, -P[P_XIV_MAX], P[P_XIV_MAX])
         S[S_XIV + 1] = clamp(S[S_XIV + 1] + ey * dt, -P[P_XIV_MAX + 1], P[P_XIV_MAX + 1])
         S[S_XIV + 2] = clamp(S[S_XIV + 2] + ez * dt, -P[P_XIV_MAX + 2], P[P_XIV_MAX + 2])
-    S[S_FC_BL] = -P[P_KV] * ex - P[P_KIV] * S[S_XIV] + m * ref[6]
-    S[S_FC_BL + 1] = -P[P_KV + 1] * ey - P[P_KIV + 1] * S[S_XIV + 1] + m * ref[7]
-    S[S_FC_BL + 2] = -P[P_KV + 2] * ez - P[P_KIV + 2] * S[S_XIV + 2] + m * (ref[8] - G)
+    S[S_FC_BL] = -P[P_KV] * ex - P[P_KIV] * S[S_XIV] + m * ref[REF_ACC]
+    S[S_FC_BL + 1] = -P[P_KV + 1] * ey - P[P_KIV + 1] * S[S_XIV + 1] + m * ref[REF_ACC + 1]
+    S[S_FC_BL + 2] = -P[P_KV + 2] * ez - P[P_KIV + 2] * S[S_XIV + 2] + m * (ref[REF_ACC + 2] - G)
 
 
 @kernel
@@ -141,17 +138,10 @@ def rate_loop(S, P, wx, wy, wz, dt, integrate):
         S[S_XIW] = clamp(S[S_XIW] + e0 * dt, -P[P_XIW_MAX], P[P_XIW_MAX])
         S[S_XIW + 1] = clamp(S[S_XIW + 1] + e1 * dt, -P[P_XIW_MAX + 1], P[P_XIW_MAX + 1])
         S[S_XIW + 2] = clamp(S[S_XIW + 2] + e2 * dt, -P[P_XIW_MAX + 2], P[P_XIW_MAX + 2])
-    # J w and J w_c_dot
-    jw0 = P[P_J] * wx + P[P_J + 1] * wy + P[P_J + 2] * wz
-    jw1 = P[P_J + 3] * wx + P[P_J + 4] * wy + P[P_J + 5] * wz
-    jw2 = P[P_J + 6] * wx + P[P_J + 7] * wy + P[P_J + 8] * wz
-    d0 = S[S_WC_DOT]
-    d1 = S[S_WC_DOT + 1]
-    d2 = S[S_WC_DOT + 2]
-    jd0 = P[P_J] * d0 + P[P_J + 1] * d1 + P[P_J + 2] * d2
-    jd1 = P[P_J + 3] * d0 + P[P_J + 4] * d1 + P[P_J + 5] * d2
-    jd2 = P[P_J + 6] * d0 + P[P_J + 7] * d1 + P[P_J + 8] * d2
-    t0 = -P[P_KW] * e0 - P[P_KIW] * S[S_XIW] + (wcy * jw2 - wcz * jw1) + jd0
-    t1 = -P[P_KW + 1] * e1 - P[P_KIW + 1] * S[S_XIW + 1] + (wcz * jw0 - wcx * jw2) + jd1
-    t2 = -P[P_KW + 2] * e2 - P[P_KIW + 2] * S[S_XIW + 2] + (wcx * jw1 - wcy * jw0) + jd2
+    jw0, jw1, jw2 = mat3_vec(P, P_J, wx, wy, wz)
+    jd0, jd1, jd2 = mat3_vec(P, P_J, S[S_WC_DOT], S[S_WC_DOT + 1], S[S_WC_DOT + 2])
+    c0, c1, c2 = cross3(wcx, wcy, wcz, jw0, jw1, jw2)
+    t0 = -P[P_KW] * e0 - P[P_KIW] * S[S_XIW] + c0 + jd0
+    t1 = -P[P_KW + 1] * e1 - P[P_KIW + 1] * S[S_XIW + 1] + c1 + jd1
+    t2 = -P[P_KW + 2] * e2 - P[P_KIW + 2] * S[S_XIW + 2] + c2 + jd2
     return t0, t1, t2

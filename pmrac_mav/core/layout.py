@@ -141,5 +141,15 @@ S_LAM_ALLOC = _s("lam_alloc", 8)       # λ̂_att, λ̂_pos floored for the allo
 S_ALLOC_STATIC = _s("alloc_static", 1) # count of inner steps allocated with the static mixer (infeasible Λ̂⁻¹ demand)
 S_SIZE = _s.size
 
+# ----------------------------------------------------------------- reference
+# The reference vector ``ref`` of :func:`pmrac_mav.core.step.outer_step`, as
+# :func:`pmrac_mav.model.trajectory.reference_at` fills it.
+REF_POS = 0                            # p_d, NED (m)
+REF_VEL = 3                            # v_d, NED (m/s)
+REF_ACC = 6                            # a_d, NED (m/s²), the feed-forward
+REF_YAW = 9                            # yaw_d (rad)
+REF_YAW_RATE = 10                      # yaw rate (rad/s), written only if the vector is long enough
+REF_SIZE = 11
+
 PARAM_BLOCKS = _p.names
 STATE_BLOCKS = _s.names

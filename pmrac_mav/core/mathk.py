@@ -122,3 +122,91 @@ def clamp(x, lo, hi):
     if x > hi:
         return hi
     return x
+
+
+# ------------------------------------------------------------ small linear algebra
+# Matrices live row-major in flat float64 vectors (the P and S arrays, the
+# plant's parameter vector) or in 9-tuples; ``A, i`` names the matrix that
+# starts at ``A[i]``.  Each helper spells out the sums in one fixed order
+# (left to right), so a kernel written with them computes bit for bit what the
+# hand-unrolled arithmetic did; numba inlines them.
+@kernel
+def mat3_vec(A, i, x0, x1, x2):
+    """``A x`` for the 3×3 matrix at ``A[i:i+9]``."""
+    return (A[i] * x0 + A[i + 1] * x1 + A[i + 2] * x2,
+            A[i + 3] * x0 + A[i + 4] * x1 + A[i + 5] * x2,
+            A[i + 6] * x0 + A[i + 7] * x1 + A[i + 8] * x2)
+
+
+@kernel
+def mat3T_vec(A, i, x0, x1, x2):
+    """``Aᵀ x`` for the 3×3 matrix at ``A[i:i+9]``."""
+    return (A[i] * x0 + A[i + 3] * x1 + A[i + 6] * x2,
+            A[i + 1] * x0 + A[i + 4] * x1 + A[i + 7] * x2,
+            A[i + 2] * x0 + A[i + 5] * x1 + A[i + 8] * x2)
+
+
+@kernel
+def mat34_vec(A, i, x0, x1, x2, x3):
+    """``A x`` for the 3×4 matrix at ``A[i:i+12]``."""
+    return (A[i] * x0 + A[i + 1] * x1 + A[i + 2] * x2 + A[i + 3] * x3,
+            A[i + 4] * x0 + A[i + 5] * x1 + A[i + 6] * x2 + A[i + 7] * x3,
+            A[i + 8] * x0 + A[i + 9] * x1 + A[i + 10] * x2 + A[i + 11] * x3)
+
+
+@kernel
+def mat34T_vec(A, i, x0, x1, x2):
+    """``Aᵀ x`` (4 values) for the 3×4 matrix at ``A[i:i+12]``."""
+    return (A[i] * x0 + A[i + 4] * x1 + A[i + 8] * x2,
+            A[i + 1] * x0 + A[i + 5] * x1 + A[i + 9] * x2,
+            A[i + 2] * x0 + A[i + 6] * x1 + A[i + 10] * x2,
+            A[i + 3] * x0 + A[i + 7] * x1 + A[i + 11] * x2)
+
+
+@kernel
+def mat4_vec(A, i, x):
+    """``A x`` (a 4-tuple) for the 4×4 matrix at ``A[i:i+16]``; ``x``: 4 indexable values."""
+    c0 = 0.0
+    c1 = 0.0
+    c2 = 0.0
+    c3 = 0.0
+    for j in range(4):
+        c0 += A[i + j] * x[j]
+        c1 += A[i + 4 + j] * x[j]
+        c2 += A[i + 8 + j] * x[j]
+        c3 += A[i + 12 + j] * x[j]
+    return c0, c1, c2, c3
+
+
+@kernel
+def mat4T_vec(A, i, x):
+    """``Aᵀ x`` (a 4-tuple) for the 4×4 matrix at ``A[i:i+16]``; ``x``: 4 indexable values."""
+    c0 = 0.0
+    c1 = 0.0
+    c2 = 0.0
+    c3 = 0.0
+    for j in range(4):
+        c0 += A[i + 4 * j] * x[j]
+        c1 += A[i + 4 * j + 1] * x[j]
+        c2 += A[i + 4 * j + 2] * x[j]
+        c3 += A[i + 4 * j + 3] * x[j]
+    return c0, c1, c2, c3
+
+
+@kernel
+def cross3(a0, a1, a2, b0, b1, b2):
+    """``a × b``."""
+    return a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0
+
+
+@kernel
+def norm3(x0, x1, x2):
+    return math.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
+
+
+@kernel
+def quat_to_rotation(w, x, y, z):
+    """``R(q)`` (FRD -> NED) of a unit quaternion as a row-major 9-tuple (use with :func:`mat3_vec`)."""
+    return (1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y - w * z), 2.0 * (x * z + w * y),
+            2.0 * (x * y + w * z), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z - w * x),
+            2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y))

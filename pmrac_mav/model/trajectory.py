@@ -50,6 +50,7 @@ import math
 
 import numpy as np
 
+from ..core.layout import REF_SIZE  # noqa: F401  (the reference layout is the controller's)
 from ..jit import kernel
 
 # --- kind codes -------------------------------------------------------------
@@ -67,8 +68,7 @@ KIND_CODES = {
 }
 KIND_NAMES = {v: k for k, v in KIND_CODES.items()}
 
-REF_SIZE = 11
-"""Length of an ``out`` vector that also receives the yaw rate."""
+# REF_SIZE: length of an ``out`` vector that also receives the yaw rate (layout: core.layout.REF_*)
 
 # --- parameter vector layout ------------------------------------------------
 # header: [0] takeoff duration T0 (0 = none), [1:4] takeoff start position,

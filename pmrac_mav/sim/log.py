@@ -23,6 +23,7 @@ import numpy as np
 from ..core import layout as L
 from ..core.mathk import quat_to_euler
 from ..jit import kernel
+from sitl.dynamics import X_MOTOR, X_POS, X_Q, X_VEL
 
 
 def _cols(prefix, names):
@@ -61,28 +62,45 @@ COLUMN_ALIASES: dict[str, str] = {
 """Names used by earlier SITL truth logs -> the vocabulary of :data:`LOG_COLUMNS`."""
 SUFFIXES = (".csv", ".npz", ".ulg")
 
+# first column of each block of LOG_COLUMNS (compile-time constants of log_row)
+C_T = IDX["t_s"]
+C_POS = IDX["pos_n"]
+C_REF = IDX["ref_n"]
+C_VEL = IDX["vel_n"]
+C_EULER = IDX["roll"]
+C_THRUST_CMD = IDX["thrust_cmd_1"]
+C_THRUST_ACT = IDX["thrust_act_1"]
+C_LAMBDA_TRUE = IDX["lambda_true_1"]
+C_LAMBDA_HAT = IDX["lambda_hat_1"]
+C_THETA_D_POS = IDX["theta_d_pos_n"]
+C_THETA_D_ATT = IDX["theta_d_att_x"]
+C_E_POS = IDX["e_pos_n"]
+C_E_ATT = IDX["e_att_x"]
+C_WIND = IDX["wind_n"]
+C_SATURATED = IDX["saturated"]
+
 
 @kernel
 def log_row(r, t, x, lam, S, ref_pos, wind_ned):
     """Fill one log row (layout :data:`LOG_COLUMNS`) from the plant state ``x`` and controller ``S``."""
-    r[0] = t
+    r[C_T] = t
     for j in range(3):
-        r[1 + j] = x[j]
-        r[4 + j] = ref_pos[j]
-        r[7 + j] = x[3 + j]
-    r[10], r[11], r[12] = quat_to_euler(x[6], x[7], x[8], x[9])
+        r[C_POS + j] = x[X_POS + j]
+        r[C_REF + j] = ref_pos[j]
+        r[C_VEL + j] = x[X_VEL + j]
+    r[C_EULER], r[C_EULER + 1], r[C_EULER + 2] = quat_to_euler(x[X_Q], x[X_Q + 1], x[X_Q + 2], x[X_Q + 3])
     for i in range(4):
-        r[13 + i] = S[L.S_U + i]
-        r[17 + i] = lam[i] * x[13 + i]
-        r[21 + i] = lam[i]
-        r[25 + i] = S[L.S_LAM_HAT + i]
+        r[C_THRUST_CMD + i] = S[L.S_U + i]
+        r[C_THRUST_ACT + i] = lam[i] * x[X_MOTOR + i]
+        r[C_LAMBDA_TRUE + i] = lam[i]
+        r[C_LAMBDA_HAT + i] = S[L.S_LAM_HAT + i]
     for j in range(3):
-        r[29 + j] = S[L.S_TH_D_POS + j]
-        r[32 + j] = S[L.S_TH_D_ATT + j]
-        r[35 + j] = S[L.S_E_POS + j]
-        r[38 + j] = S[L.S_E_ATT + j]
-        r[41 + j] = wind_ned[j]
-    r[44] = S[L.S_SATURATED]
+        r[C_THETA_D_POS + j] = S[L.S_TH_D_POS + j]
+        r[C_THETA_D_ATT + j] = S[L.S_TH_D_ATT + j]
+        r[C_E_POS + j] = S[L.S_E_POS + j]
+        r[C_E_ATT + j] = S[L.S_E_ATT + j]
+        r[C_WIND + j] = wind_ned[j]
+    r[C_SATURATED] = S[L.S_SATURATED]
 
 
 class FlightLog:

@@ -40,9 +40,9 @@ from ..jit import kernel
 from ..model.trajectory import REF_SIZE, reference_at
 from .log import LOG_COLUMNS, FlightLog, log_row
 from .metrics import flight_metrics
-from sitl.dynamics import CRASH_REASONS, P_GROUND_Z, W_IMPACT_MAX, W_RESTING, X_POS, crash_check
+from sitl.dynamics import CRASH_REASONS, PL_GROUND_Z, W_IMPACT_MAX, W_RESTING, X_POS, crash_check
 from sitl.plant import Plant, advance
-from sitl.sensors import SAMPLES_PER_CALL, sensor_latest
+from sitl.sensors import M_OMEGA, M_POS, M_Q, M_VEL, MEAS_SIZE, SAMPLES_PER_CALL, sensor_latest
 from sitl.timeline import TimelinePlayer
 
 LOOP_DONE = 0
@@ -96,11 +96,11 @@ def closed_loop(k, k_end, n_ticks, n_inner, outer_every, dt_phys,
         sensor_latest(t, s_period, s_delay, s_k_last, s_enabled, hist_t, hist_x, hist_head, s_noise, s_idx,
                       s_bias, meas, meas_acc, scratch)
         for j in range(3):
-            pos[j] = meas[j]
-            vel[j] = meas[3 + j]
-            w[j] = meas[10 + j]
+            pos[j] = meas[M_POS + j]
+            vel[j] = meas[M_VEL + j]
+            w[j] = meas[M_OMEGA + j]
         for j in range(4):
-            q[j] = meas[6 + j]
+            q[j] = meas[M_Q + j]
         S[L.S_LANDED] = work[W_RESTING]
         if k % outer_every == 0:
             reference_at(traj_kind, traj_prm, t, ref)
@@ -186,7 +186,7 @@ def simulate(scenario: ScenarioConfig, architecture: str = "baseline",
     crash = scenario.crash
     sens, wind = plant.sensors, plant.wind
     bufs = dict(mix=np.zeros((4, 4)), q=np.zeros(4), w=np.zeros(3), pos=np.zeros(3), vel=np.zeros(3),
-                ref=np.zeros(REF_SIZE), meas=np.zeros(13), meas_acc=np.zeros(3), scratch=np.zeros(13))
+                ref=np.zeros(REF_SIZE), meas=np.zeros(MEAS_SIZE), meas_acc=np.zeros(3), scratch=np.zeros(MEAS_SIZE))
     log_i = np.zeros(1, dtype=np.int64)
     counters = np.zeros(6, dtype=np.int64)
     u_acc = np.zeros(8)
@@ -224,7 +224,7 @@ def simulate(scenario: ScenarioConfig, architecture: str = "baseline",
             break
     wall = time.perf_counter() - t0
     plant.cmd[:] = ctrl.S[L.S_U:L.S_U + 4]
-    plant.contact = 1 if plant.x[X_POS + 2] >= plant.prm[P_GROUND_Z] - 1e-9 else 0
+    plant.contact = 1 if plant.x[X_POS + 2] >= plant.prm[PL_GROUND_Z] - 1e-9 else 0
     if crash_code:
         plant.crashed = True
         plant.crash_reason = CRASH_REASONS[crash_code]
