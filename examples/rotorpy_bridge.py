@@ -23,7 +23,6 @@ import numpy as np
 
 from pmrac_mav.config.vehicle import RotorConfig, VehicleConfig
 from pmrac_mav.controller import Controller
-from pmrac_mav.core import layout as L
 from pmrac_mav.model.effectiveness import moment_map
 
 FLIP = np.array([1.0, -1.0, -1.0])  # (x, y, z-up) world / FLU body  <->  NED-like world / FRD body
@@ -92,8 +91,7 @@ class PmracRotorPyController:
         if t - self._t_inner >= self.inner_dt - 1e-9:
             self._t_inner = t
             self._thrust, _ = self.ctrl.update_inner(t, q_ned, FLIP * state["w"])
-        S = self.ctrl.S
-        qd = S[L.S_QD:L.S_QD + 4]
+        qd = self.ctrl.attitude_setpoint
         thrust = self._thrust.copy()
         return {  # RotorPy reads these for its plots; only cmd_motor_thrusts drives its plant
             "cmd_motor_thrusts": thrust,
@@ -101,7 +99,7 @@ class PmracRotorPyController:
             "cmd_thrust": float(thrust.sum()),
             "cmd_moment": FLIP * (self.W_M @ thrust),
             "cmd_q": np.array([qd[1], -qd[2], -qd[3], qd[0]]),
-            "cmd_w": FLIP * S[L.S_WC:L.S_WC + 3],
+            "cmd_w": FLIP * self.ctrl.rate_setpoint,
             "cmd_v": np.zeros(3),
             "cmd_acc": np.zeros(3),
         }

@@ -93,9 +93,7 @@ def trial(quad_params, arch, rate_hz, eff, rotor, ref, wind, duration_s=5.0, con
              "wind": np.array(wind, dtype=float), "rotor_speeds": np.full(4, hover_w)}
     plant = Multirotor(quad_params, initial_state=state, control_abstraction="cmd_motor_thrusts", aero=AERO)
     hover_t = quad_params["mass"] * ROTORPY_G / 4
-    from pmrac_mav.core import layout as L
-    ctrl.S[L.S_U:L.S_U + 4] = hover_t
-    ctrl.S[L.S_SLAG:L.S_SLAG + 4] = hover_t
+    ctrl.start_in_hover(hover_t)
     dt = 1.0 / rate_hz
     outer_every = max(1, int(round(rate_hz / 100.0)))
     n = int(round(duration_s / dt))

@@ -269,6 +269,12 @@ class Controller:
         self.S[:] = initial_state(self.P)
         self.S[L.S_ARMED] = armed
 
+    def start_in_hover(self, thrust_n) -> None:
+        """Take over a vehicle already flying: the last sent rotor thrusts and the motor-lag
+        model of the applied thrusts start at ``thrust_n`` (N, one value or one per rotor)."""
+        self.S[L.S_U:L.S_U + 4] = thrust_n
+        self.S[L.S_SLAG:L.S_SLAG + 4] = thrust_n
+
     def set_armed(self, armed: bool) -> None:
         self.S[L.S_ARMED] = 1.0 if armed else 0.0
 
@@ -287,10 +293,10 @@ class Controller:
     # -------------------------------------------------------------- the loops
     def set_reference(self, pos_ned, vel_ned=(0.0, 0.0, 0.0), acc_ned=(0.0, 0.0, 0.0), yaw_rad=0.0) -> None:
         r = self._ref
-        r[0:3] = pos_ned
-        r[3:6] = vel_ned
-        r[6:9] = acc_ned
-        r[9] = yaw_rad
+        r[L.REF_POS:L.REF_POS + 3] = pos_ned
+        r[L.REF_VEL:L.REF_VEL + 3] = vel_ned
+        r[L.REF_ACC:L.REF_ACC + 3] = acc_ned
+        r[L.REF_YAW] = yaw_rad
 
     def update_outer(self, t_s: float, pos_ned, vel_ned, q_wxyz) -> bool:
         """Position sample: position loop and position predictor. False if rejected."""
@@ -321,6 +327,26 @@ class Controller:
     @property
     def command(self) -> np.ndarray:
         return self.S[L.S_CMD:L.S_CMD + 4].copy()
+
+    @property
+    def attitude_setpoint(self) -> np.ndarray:
+        """Desired attitude ``q_d`` [w, x, y, z] (FRD -> NED) of the last outer step, a copy."""
+        return self.S[L.S_QD:L.S_QD + 4].copy()
+
+    @property
+    def rate_setpoint(self) -> np.ndarray:
+        """Body-rate command ``w_c`` (rad/s, FRD) of the last inner step, a copy."""
+        return self.S[L.S_WC:L.S_WC + 3].copy()
+
+    @property
+    def collective_thrust_n(self) -> float:
+        """Collective thrust request ``T_c`` (N) of the last inner step."""
+        return float(self.S[L.S_TC])
+
+    @property
+    def rotor_thrust_max_n(self) -> float:
+        """Per-rotor maximum thrust ``T_max`` (N) the controller allocates against."""
+        return float(self.P[L.P_TMAX])
 
     @property
     def saturated(self) -> bool:

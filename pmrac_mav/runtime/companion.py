@@ -219,11 +219,8 @@ def rates_thrust(ctrl) -> tuple[tuple, float]:
     """(body-rate command w_c in rad/s, collective thrust 0..1) of the controller's last inner step, for
     ``--output rates-mavlink``. The thrust is PX4's normalised collective: thrust relative to the
     maximum, T_c / (4 T_max) (PX4's THR_MDL_FAC model turns relative thrust into the motor signal)."""
-    from ..core import layout as L
-
-    S, P = ctrl.S, ctrl.P
-    w = (float(S[L.S_WC]), float(S[L.S_WC + 1]), float(S[L.S_WC + 2]))
-    thrust = min(max(float(S[L.S_TC]) / (4.0 * float(P[L.P_TMAX])), 0.0), 1.0)
+    w = tuple(float(v) for v in ctrl.rate_setpoint)
+    thrust = min(max(ctrl.collective_thrust_n / (4.0 * ctrl.rotor_thrust_max_n), 0.0), 1.0)
     return w, thrust
 
 

@@ -27,6 +27,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 
@@ -50,6 +51,73 @@ LOOP_REFILL = 1
 LOOP_CRASH = 2
 
 
+# The arrays :func:`closed_loop` works on, grouped by owner (numba compiles a
+# namedtuple argument to a struct: field access costs nothing).
+class PlantArrays(NamedTuple):
+    """The :class:`~sitl.plant.Plant`'s state, parameters and disturbances."""
+    x: np.ndarray
+    prm: np.ndarray
+    work: np.ndarray
+    lam: np.ndarray
+    lam_target: np.ndarray
+    lam_rate: np.ndarray
+    force_ext: np.ndarray
+    torque_ext: np.ndarray
+    accel3: np.ndarray
+
+
+class WindArrays(NamedTuple):
+    """The plant's :class:`~sitl.wind.WindModel`."""
+    state: np.ndarray
+    prm: np.ndarray
+    noise: np.ndarray
+    idx: np.ndarray
+    wind_ned: np.ndarray
+
+
+class SensorArrays(NamedTuple):
+    """The plant's :class:`~sitl.sensors.SensorModel` and the measurement buffers."""
+    hist_t: np.ndarray
+    hist_x: np.ndarray
+    hist_head: np.ndarray
+    period: np.ndarray
+    delay: np.ndarray
+    k_last: np.ndarray
+    enabled: bool
+    noise: np.ndarray
+    idx: np.ndarray
+    bias: np.ndarray
+    meas: np.ndarray
+    meas_acc: np.ndarray
+    scratch: np.ndarray
+
+
+class ControllerArrays(NamedTuple):
+    """The :class:`~pmrac_mav.controller.Controller`'s ``S``/``P`` and its input buffers."""
+    S: np.ndarray
+    P: np.ndarray
+    mix: np.ndarray
+    q: np.ndarray
+    w: np.ndarray
+    pos: np.ndarray
+    vel: np.ndarray
+    ref: np.ndarray
+
+
+class RunArrays(NamedTuple):
+    """The reference, the crash limits and what the loop writes out."""
+    traj_kind: int
+    traj_prm: np.ndarray
+    max_tilt: float
+    max_pos_err: float
+    max_touch: float
+    log: np.ndarray
+    log_i: np.ndarray
+    counters: np.ndarray
+    u_acc: np.ndarray
+    out: np.ndarray
+
+
 @dataclass
 class SimResult:
     """What one closed-loop run produced."""
@@ -69,13 +137,12 @@ def hover_thrust_n(vehicle) -> float:
 
 
 @kernel
-def closed_loop(k, k_end, n_ticks, n_inner, outer_every, dt_phys,
-                x, prm, work, lam, lam_target, lam_rate, force_ext, torque_ext, accel3,
-                wind_state, wind_prm, wind_noise, wind_idx, wind_ned, hist_t, hist_x, hist_head,
-                s_period, s_delay, s_k_last, s_enabled, s_noise, s_idx, s_bias, meas, meas_acc, scratch,
-                S, P, mix, q, w, pos, vel, ref, traj_kind, traj_prm,
-                max_tilt, max_pos_err, max_touch, log, log_i, counters, u_acc, out):
+def closed_loop(k, k_end, n_ticks, n_inner, outer_every, dt_phys, pl, wd, sn, ct, run):
     """Ticks ``k .. k_end-1`` of the closed loop (steps 2–5 of the module docstring).
+
+    ``pl``, ``wd``, ``sn``, ``ct``, ``run``: :class:`PlantArrays`,
+    :class:`WindArrays`, :class:`SensorArrays`, :class:`ControllerArrays`,
+    :class:`RunArrays`.
 
     Returns ``LOOP_DONE``, ``LOOP_REFILL`` (a noise block ran low: the caller
     draws a new one and calls again from ``out[0]``), or ``LOOP_CRASH`` (crash
@@ -84,6 +151,11 @@ def closed_loop(k, k_end, n_ticks, n_inner, outer_every, dt_phys,
     ticks whose force was tilt/thrust-limited, outer ticks]; ``u_acc`` = per-rotor sum
     and sum of squares of the sent thrust over the airborne inner ticks (8 values).
     """
+    x, prm, work, lam, force_ext, torque_ext = pl.x, pl.prm, pl.work, pl.lam, pl.force_ext, pl.torque_ext
+    wind_noise, wind_idx, wind_ned = wd.noise, wd.idx, wd.wind_ned
+    s_enabled, s_noise, s_idx, meas = sn.enabled, sn.noise, sn.idx, sn.meas
+    S, P, mix, q, w, pos, vel, ref = ct.S, ct.P, ct.mix, ct.q, ct.w, ct.pos, ct.vel, ct.ref
+    log, log_i, counters, u_acc, out = run.log, run.log_i, run.counters, run.u_acc, run.out
     dt_inner = n_inner * dt_phys
     while k < k_end:
         if s_enabled and s_noise.shape[0] - s_idx[0] < SAMPLES_PER_CALL:
@@ -93,8 +165,8 @@ def closed_loop(k, k_end, n_ticks, n_inner, outer_every, dt_phys,
             out[0] = k
             return LOOP_REFILL
         t = k * dt_inner
-        sensor_latest(t, s_period, s_delay, s_k_last, s_enabled, hist_t, hist_x, hist_head, s_noise, s_idx,
-                      s_bias, meas, meas_acc, scratch)
+        sensor_latest(t, sn.period, sn.delay, sn.k_last, s_enabled, sn.hist_t, sn.hist_x, sn.hist_head,
+                      s_noise, s_idx, sn.bias, meas, sn.meas_acc, sn.scratch)
         for j in range(3):
             pos[j] = meas[M_POS + j]
             vel[j] = meas[M_VEL + j]
@@ -103,13 +175,13 @@ def closed_loop(k, k_end, n_ticks, n_inner, outer_every, dt_phys,
             q[j] = meas[M_Q + j]
         S[L.S_LANDED] = work[W_RESTING]
         if k % outer_every == 0:
-            reference_at(traj_kind, traj_prm, t, ref)
+            reference_at(run.traj_kind, run.traj_prm, t, ref)
             outer_step(S, P, t, pos, vel, q, ref)
             if work[W_RESTING] < 0.5:
                 counters[5] += 1
                 if S[L.S_TILT_LIMITED] > 0.5:
                     counters[4] += 1
-            code = crash_check(x, prm, ref, max_tilt, max_pos_err, max_touch, work[W_IMPACT_MAX])
+            code = crash_check(x, prm, ref, run.max_tilt, run.max_pos_err, run.max_touch, work[W_IMPACT_MAX])
             work[W_IMPACT_MAX] = 0.0
             log_row(log[log_i[0]], t, x, lam, S, ref, wind_ned)
             log_i[0] += 1
@@ -135,9 +207,9 @@ def closed_loop(k, k_end, n_ticks, n_inner, outer_every, dt_phys,
             counters[2] += lo
             counters[3] += hi
         if k < n_ticks:
-            advance(x, S[L.S_U:L.S_U + 4], lam, lam_target, lam_rate, wind_state, wind_prm, wind_noise,
+            advance(x, S[L.S_U:L.S_U + 4], lam, pl.lam_target, pl.lam_rate, wd.state, wd.prm, wind_noise,
                     wind_idx[0], wind_ned, force_ext, torque_ext, prm, work, k * n_inner, dt_phys, n_inner,
-                    hist_t, hist_x, hist_head, accel3)
+                    sn.hist_t, sn.hist_x, sn.hist_head, pl.accel3)
             wind_idx[0] += n_inner
         k += 1
     out[0] = k
@@ -169,8 +241,7 @@ def simulate(scenario: ScenarioConfig, architecture: str = "baseline",
         # an airborne start: the controller takes over a vehicle already in hover
         hover = np.full(4, hover_thrust_n(vehicle))
         plant.reset(ini.position_ned_m, yaw0, vel_ned_m_s=ini.velocity_ned_m_s, motor_thrust_n=hover)
-        ctrl.S[L.S_U:L.S_U + 4] = hover
-        ctrl.S[L.S_SLAG:L.S_SLAG + 4] = hover
+        ctrl.start_in_hover(hover)
     traj_kind, traj_prm = scenario.trajectory_params()
     timeline = TimelinePlayer(scenario.events, vehicle)
 
@@ -185,12 +256,12 @@ def simulate(scenario: ScenarioConfig, architecture: str = "baseline",
     })
     crash = scenario.crash
     sens, wind = plant.sensors, plant.wind
-    bufs = dict(mix=np.zeros((4, 4)), q=np.zeros(4), w=np.zeros(3), pos=np.zeros(3), vel=np.zeros(3),
-                ref=np.zeros(REF_SIZE), meas=np.zeros(MEAS_SIZE), meas_acc=np.zeros(3), scratch=np.zeros(MEAS_SIZE))
-    log_i = np.zeros(1, dtype=np.int64)
-    counters = np.zeros(6, dtype=np.int64)
-    u_acc = np.zeros(8)
-    out = np.zeros(2, dtype=np.int64)
+    meas = (np.zeros(MEAS_SIZE), np.zeros(3), np.zeros(MEAS_SIZE))
+    ctrl_bufs = (np.zeros((4, 4)), np.zeros(4), np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(REF_SIZE))
+    run = RunArrays(traj_kind, traj_prm, math.radians(crash.max_tilt_deg), crash.max_pos_err_m,
+                    crash.max_touchdown_speed_m_s, log.data, np.zeros(1, dtype=np.int64),
+                    np.zeros(6, dtype=np.int64), np.zeros(8), np.zeros(2, dtype=np.int64))
+    log_i, counters, u_acc, out = run.log_i, run.counters, run.u_acc, run.out
     event_ticks = [_event_tick(e.t_s, dt_inner) for e in timeline.events]
     t0 = time.perf_counter()
     k = 0
@@ -204,17 +275,14 @@ def simulate(scenario: ScenarioConfig, architecture: str = "baseline",
             if sens.enabled:
                 sens.ensure_noise()
             wind.ensure_noise(n_inner)
-            status = closed_loop(
-                k, k_end, n_ticks, n_inner, outer_every, plant.dt_s,
-                plant.x, plant.prm, plant.work, plant.lam, plant.lam_target, plant.lam_rate,
-                plant.force_ext_ned, plant.torque_ext_frd, plant.accel_frd,
-                wind.state, wind.prm, wind.noise, wind.noise_idx, wind.wind_ned,
-                sens.hist_t, sens.hist_x, sens.hist_head,
-                sens.period_s, sens.delay_s, sens.k_last, sens.enabled, sens.noise, sens.noise_idx,
-                sens.bias12, bufs["meas"], bufs["meas_acc"], bufs["scratch"],
-                ctrl.S, ctrl.P, bufs["mix"], bufs["q"], bufs["w"], bufs["pos"], bufs["vel"], bufs["ref"],
-                traj_kind, traj_prm, math.radians(crash.max_tilt_deg), crash.max_pos_err_m,
-                crash.max_touchdown_speed_m_s, log.data, log_i, counters, u_acc, out)
+            # (re)built at every call: the Python side replaces a noise block that ran low
+            pl = PlantArrays(plant.x, plant.prm, plant.work, plant.lam, plant.lam_target, plant.lam_rate,
+                             plant.force_ext_ned, plant.torque_ext_frd, plant.accel_frd)
+            wd = WindArrays(wind.state, wind.prm, wind.noise, wind.noise_idx, wind.wind_ned)
+            sn = SensorArrays(sens.hist_t, sens.hist_x, sens.hist_head, sens.period_s, sens.delay_s, sens.k_last,
+                              sens.enabled, sens.noise, sens.noise_idx, sens.bias12, *meas)
+            ct = ControllerArrays(ctrl.S, ctrl.P, *ctrl_bufs)
+            status = closed_loop(k, k_end, n_ticks, n_inner, outer_every, plant.dt_s, pl, wd, sn, ct, run)
             k = int(out[0])
             plant.step_count = min(k, n_ticks) * n_inner
             if status != LOOP_REFILL:
@@ -223,7 +291,7 @@ def simulate(scenario: ScenarioConfig, architecture: str = "baseline",
             crash_code = int(out[1])
             break
     wall = time.perf_counter() - t0
-    plant.cmd[:] = ctrl.S[L.S_U:L.S_U + 4]
+    plant.cmd[:] = ctrl.thrust_n
     plant.contact = 1 if plant.x[X_POS + 2] >= plant.prm[PL_GROUND_Z] - 1e-9 else 0
     if crash_code:
         plant.crashed = True
