@@ -66,6 +66,11 @@ LAMBDA_HORIZONTAL_WEIGHT = 0.0
 VERTICAL_DISTURBANCE_LEAK_1_S = 0.5
 
 
+def _state_copy(i: int, n: int, doc: str) -> property:
+    """A read-only property: a copy of the controller state block ``S[i:i+n]``."""
+    return property(lambda self: self.S[i:i + n].copy(), doc=doc)
+
+
 class ControllerError(ValueError):
     """A controller cannot be built for this vehicle/configuration."""
 
@@ -320,23 +325,11 @@ class Controller:
         return self.update_inner(t_s, q_wxyz, omega_frd)
 
     # ---------------------------------------------------------------- outputs
-    @property
-    def thrust_n(self) -> np.ndarray:
-        return self.S[L.S_U:L.S_U + 4].copy()
-
-    @property
-    def command(self) -> np.ndarray:
-        return self.S[L.S_CMD:L.S_CMD + 4].copy()
-
-    @property
-    def attitude_setpoint(self) -> np.ndarray:
-        """Desired attitude ``q_d`` [w, x, y, z] (FRD -> NED) of the last outer step, a copy."""
-        return self.S[L.S_QD:L.S_QD + 4].copy()
-
-    @property
-    def rate_setpoint(self) -> np.ndarray:
-        """Body-rate command ``w_c`` (rad/s, FRD) of the last inner step, a copy."""
-        return self.S[L.S_WC:L.S_WC + 3].copy()
+    thrust_n = _state_copy(L.S_U, 4, "Rotor thrusts (N) sent by the last inner step (after desaturation), a copy.")
+    command = _state_copy(L.S_CMD, 4, "Normalised motor commands (0..1) of the last inner step, a copy.")
+    attitude_setpoint = _state_copy(L.S_QD, 4, "Desired attitude q_d [w, x, y, z] (FRD -> NED) of the last outer "
+                                               "step, a copy.")
+    rate_setpoint = _state_copy(L.S_WC, 3, "Body-rate command w_c (rad/s, FRD) of the last inner step, a copy.")
 
     @property
     def collective_thrust_n(self) -> float:

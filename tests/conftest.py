@@ -50,3 +50,47 @@ def controller_config():
     from pmrac_mav.config.controller import ControllerConfig
 
     return ControllerConfig()
+
+
+def stop_process(p, timeout_s: float = 30.0):
+    """End a child process the test started, by its PID: SIGTERM, then SIGKILL if it does not
+    exit within ``timeout_s``. Returns its exit code."""
+    import os
+    import signal
+    import subprocess
+
+    if p.poll() is None:
+        os.kill(p.pid, signal.SIGTERM)
+        try:
+            p.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            os.kill(p.pid, signal.SIGKILL)
+            p.wait(timeout_s)
+    return p.returncode
+
+
+def hover_scenario_toml(vehicle, duration_s: float, *, head: str = "", tail: str = "",
+                        takeoff_s: float | None = None) -> str:
+    """Scenario text: start on the ground at the origin and hover 2 m up. ``head``: more top-level
+    keys; ``tail``: more tables (``[sensors]``, ``[[events]]``, ...)."""
+    reference = ['kind = "hover"', "position_ned_m = [0.0, 0.0, -2.0]"]
+    if takeoff_s is not None:
+        reference.append(f"takeoff_s = {takeoff_s}")
+    parts = [head.strip(), f"duration_s = {duration_s}", f'vehicle = "{Path(vehicle).as_posix()}"',
+             "[initial]", "position_ned_m = [0.0, 0.0, 0.0]", "on_ground = true", "[reference]", *reference,
+             tail.strip()]
+    return "\n".join(p for p in parts if p) + "\n"
+
+
+def quat_mul(a, b):
+    """Hamilton product of two [w, x, y, z] quaternions (numpy; a reference independent of the kernels)."""
+    import numpy as np
+
+    w1, x1, y1, z1 = a
+    w2, x2, y2, z2 = b
+    return np.array([
+        w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
+        w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+        w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+        w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
+    ])

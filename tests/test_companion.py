@@ -144,6 +144,14 @@ class Rig:
         t0 = self.core._t0
         await self.until(lambda: self.sitl.t_s > t0 + self.cfg.takeoff_s + 1.0, "hover")
 
+    async def hover_then_pause(self) -> int:
+        """Fly to hover, then freeze the autopilot (no more samples); returns its last time (ms)
+        so a test can feed its own samples after it."""
+        await self.fly_to_hover()
+        self.polling = False
+        await asyncio.sleep(0.05)
+        return int(self.core.latest_time_s * 1000)
+
     async def stop(self):
         self.comp.stop("test done")
         try:
@@ -273,10 +281,7 @@ async def test_stale_position_on_message_time(vehicle_cfg, warm_controller):
 
 async def test_non_finite_and_out_of_range_telemetry_rejected_and_counted(vehicle_cfg, warm_controller):
     rig = Rig(vehicle_cfg, warm_controller)
-    await rig.fly_to_hover()
-    rig.polling = False
-    await asyncio.sleep(0.05)
-    t_ms = int(rig.core.latest_time_s * 1000)
+    t_ms = await rig.hover_then_pause()
     n_sp = len(rig.companion_sent("SET_ACTUATOR_CONTROL_TARGET"))
     last = rig.companion_sent("SET_ACTUATOR_CONTROL_TARGET")[-1]
     nan = float("nan")
@@ -299,10 +304,7 @@ async def test_non_finite_and_out_of_range_telemetry_rejected_and_counted(vehicl
 
 async def test_messages_from_other_systems_and_components_are_ignored(vehicle_cfg, warm_controller):
     rig = Rig(vehicle_cfg, warm_controller)
-    await rig.fly_to_hover()
-    rig.polling = False
-    await asyncio.sleep(0.05)
-    t_ms = int(rig.core.latest_time_s * 1000)
+    t_ms = await rig.hover_then_pause()
     n_sp = len(rig.companion_sent("SET_ACTUATOR_CONTROL_TARGET"))
     before = rig.core.counters["ignored_foreign"]
     att = M.MAVLink_attitude_quaternion_message(t_ms + 10, 1, 0, 0, 0, 0, 0, 0, [0] * 4)
@@ -425,9 +427,7 @@ async def test_unanswered_arm_times_out_with_a_typed_error(vehicle_cfg, warm_con
 
 async def test_one_old_timestamp_frame_is_an_outlier_not_a_clock_reset(vehicle_cfg, warm_controller):
     rig = Rig(vehicle_cfg, warm_controller)
-    await rig.fly_to_hover()
-    rig.polling = False
-    await asyncio.sleep(0.05)
+    await rig.hover_then_pause()
     t_last = rig.core.latest_time_s
     nan = float("nan")
     rig.feed_as(M.MAVLink_attitude_quaternion_message(100, 1, 0, 0, 0, 0, 0, 0, [0] * 4))    # one old frame
@@ -449,9 +449,7 @@ async def test_one_old_timestamp_frame_is_an_outlier_not_a_clock_reset(vehicle_c
 
 async def test_autopilot_clock_reset_in_flight_is_a_safety_hold(vehicle_cfg, warm_controller):
     rig = Rig(vehicle_cfg, warm_controller)
-    await rig.fly_to_hover()
-    rig.polling = False
-    await asyncio.sleep(0.05)
+    await rig.hover_then_pause()
     n = rig.cfg.clock_reset_samples
     for k in range(n):  # a rebooted autopilot: consistent samples on a new clock
         rig.feed_as(M.MAVLink_attitude_quaternion_message(100 + 4 * k, 1, 0, 0, 0, 0, 0, 0, [0] * 4))

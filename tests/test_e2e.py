@@ -26,7 +26,7 @@ from pmrac_mav.runtime.cli import cmd_inject, cmd_profile_play
 from pmrac_mav.link.transport import free_udp_port
 from sitl.mavlink_vehicle import SitlThread, build_sitl
 
-from conftest import ROOT
+from conftest import ROOT, hover_scenario_toml, stop_process
 WAIT_S = 240.0
 HOVER_NED = np.array([0.0, 0.0, -2.0])
 
@@ -75,13 +75,7 @@ class Proc:
         return self.p.wait(timeout)
 
     def stop(self) -> None:
-        if self.p.poll() is None:
-            os.kill(self.p.pid, signal.SIGTERM)
-            try:
-                self.p.wait(30)
-            except subprocess.TimeoutExpired:
-                os.kill(self.p.pid, signal.SIGKILL)
-                self.p.wait(30)
+        stop_process(self.p)
         self._fh.close()
 
     def text(self) -> str:
@@ -223,15 +217,7 @@ def test_profile_play_sends_a_scenario_timeline(sitl_gcs, tmp_path):
     sitl, url = sitl_gcs
     vehicle = (ROOT / "configs/vehicles/px4_sih_quadx.toml").as_posix()
     scenario = tmp_path / "profile.toml"
-    scenario.write_text(f"""
-duration_s = 5.0
-vehicle = "{vehicle}"
-[initial]
-position_ned_m = [0.0, 0.0, 0.0]
-on_ground = true
-[reference]
-kind = "hover"
-position_ned_m = [0.0, 0.0, -2.0]
+    scenario.write_text(hover_scenario_toml(vehicle, 5.0, tail="""
 [[events]]
 t_s = 0.2
 type = "rotor"
@@ -256,7 +242,7 @@ type = "rotor"
 motor = 2
 efficiency = 0.6
 ramp_s = 0.5
-""")
+"""))
     seen = []
 
     def watch():
@@ -386,18 +372,8 @@ def test_sigkilled_companion_the_sitl_holds_then_lands(tmp_path):
 def _comparison_scenario(tmp_path, noise: bool) -> Path:
     vehicle = (ROOT / "configs/vehicles/px4_sih_quadx.toml").as_posix()
     path = tmp_path / ("noisy.toml" if noise else "exact.toml")
-    path.write_text(f"""
-name = "mavlink_vs_inprocess"
-duration_s = 10.0
-seed = 7
-vehicle = "{vehicle}"
-[initial]
-position_ned_m = [0.0, 0.0, 0.0]
-on_ground = true
-[reference]
-kind = "hover"
-position_ned_m = [0.0, 0.0, -2.0]
-takeoff_s = 3.0
+    path.write_text(hover_scenario_toml(vehicle, 10.0, head='name = "mavlink_vs_inprocess"\nseed = 7', takeoff_s=3.0,
+                                        tail=f"""
 [sensors]
 enabled = {"true" if noise else "false"}
 [[events]]
@@ -405,7 +381,7 @@ t_s = 5.0
 type = "rotor"
 motor = 3
 efficiency = 0.7
-""")
+"""))
     return path
 
 

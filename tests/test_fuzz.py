@@ -29,7 +29,7 @@ import pytest
 
 from pmrac_mav.link.transport import free_udp_port, mavlink as M
 
-from conftest import ROOT
+from conftest import ROOT, stop_process
 
 PER_PROCESS = 20_000
 ATTACK_S = 12.0
@@ -57,15 +57,9 @@ class Proc:
         return self.p.poll() is None
 
     def stop(self) -> int:
-        if self.p.poll() is None:
-            os.kill(self.p.pid, signal.SIGTERM)
-            try:
-                self.p.wait(30)
-            except subprocess.TimeoutExpired:
-                os.kill(self.p.pid, signal.SIGKILL)
-                self.p.wait(30)
+        code = stop_process(self.p)
         self._fh.close()
-        return self.p.returncode
+        return code
 
     def text(self) -> str:
         return self.out.read_text() if self.out.is_file() else ""

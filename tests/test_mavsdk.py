@@ -50,6 +50,16 @@ async def until(pred, timeout_s: float = TIMEOUT_S) -> None:
     await asyncio.wait_for(_poll(), timeout_s)
 
 
+@contextlib.asynccontextmanager
+async def ground_station(port: int):
+    """MAVSDK as a ground station on ``udpin://127.0.0.1:port``; yields the first autopilot."""
+    async with Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION)) as sdk:
+        await sdk.add_any_connection(f"udpin://127.0.0.1:{port}")
+        vehicle = await sdk.first_autopilot(timeout_s=TIMEOUT_S)
+        assert vehicle is not None
+        yield vehicle
+
+
 @pytest.fixture
 def sitl_udp():
     port = free_udp_port()
@@ -61,10 +71,7 @@ def sitl_udp():
 
 async def test_mavsdk_connects_reads_telemetry_arms_and_injects_a_motor_failure(sitl_udp):
     sitl, port = sitl_udp
-    async with Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION)) as sdk:
-        await sdk.add_any_connection(f"udpin://127.0.0.1:{port}")
-        vehicle = await sdk.first_autopilot(timeout_s=TIMEOUT_S)
-        assert vehicle is not None
+    async with ground_station(port) as vehicle:
         tel = TelemetryAsync(vehicle)
 
         pv = await first(tel.subscribe_position_velocity_ned(), lambda v: math.isfinite(v.position.down_m))
@@ -99,10 +106,7 @@ async def test_mavsdk_connects_reads_telemetry_arms_and_injects_a_motor_failure(
 
 async def test_mavsdk_param_round_trip_int32_and_float(sitl_udp):
     sitl, port = sitl_udp
-    async with Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION)) as sdk:
-        await sdk.add_any_connection(f"udpin://127.0.0.1:{port}")
-        vehicle = await sdk.first_autopilot(timeout_s=TIMEOUT_S)
-        assert vehicle is not None
+    async with ground_station(port) as vehicle:
         par = ParamAsync(vehicle)
         assert await within(par.get_param_int("SYS_FAILURE_EN")) == 1
         assert await within(par.get_param_float("COM_OF_LOSS_T")) == pytest.approx(1.0)
@@ -125,10 +129,7 @@ async def test_mavsdk_offboard_actuator_control_needs_a_stream_first(sitl_udp):
     from mavsdk.plugins.offboard import ActuatorControl, ActuatorControlGroup, OffboardError
 
     sitl, port = sitl_udp
-    async with Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION)) as sdk:
-        await sdk.add_any_connection(f"udpin://127.0.0.1:{port}")
-        vehicle = await sdk.first_autopilot(timeout_s=TIMEOUT_S)
-        assert vehicle is not None
+    async with ground_station(port) as vehicle:
         off = OffboardAsync(vehicle)
         controls = ActuatorControl([ActuatorControlGroup([0.2, 0.2, 0.2, 0.2, 0.0, 0.0, 0.0, 0.0])])
         await within(off.set_actuator_control(controls))  # MAVSDK streams it from now on (20 Hz)

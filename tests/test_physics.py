@@ -13,6 +13,7 @@ from sitl.dynamics import (
     moment_map, new_work, plant_params, rk4_step, rotation_ned_frd, specific_force_frd,
 )
 from sitl.plant import Plant
+from conftest import quat_mul
 
 Z3 = np.zeros(3)
 
@@ -26,17 +27,6 @@ def airborne_hover(v, rate_hz=500.0, z=-10.0, **kw):
     h = hover_thrust(p.vehicle)
     p.reset((0.0, 0.0, z), motor_thrust_n=[h] * 4)
     return p, h
-
-
-def quat_mul(a, b):
-    w1, x1, y1, z1 = a
-    w2, x2, y2, z2 = b
-    return np.array([
-        w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
-        w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-        w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
-        w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
-    ])
 
 
 # --- parameters -------------------------------------------------------------------

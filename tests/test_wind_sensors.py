@@ -14,22 +14,12 @@ from sitl.sensors import (
     CHANNELS, M_OMEGA, M_POS, M_Q, M_VEL, MEAS_SIZE, NOISE_SIZE, SensorModel, sense,
 )
 from sitl.wind import GUST_CAPACITY, WIND_PRM_SIZE, WindModel, wind_from_speed_dir, wind_step
+from conftest import quat_mul
 
 
 
 def quat_conj(q):
     return np.array([q[0], -q[1], -q[2], -q[3]])
-
-
-def quat_mul(a, b):
-    w1, x1, y1, z1 = a
-    w2, x2, y2, z2 = b
-    return np.array([
-        w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
-        w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-        w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
-        w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
-    ])
 
 
 # --- wind ---------------------------------------------------------------------------------

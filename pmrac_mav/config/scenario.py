@@ -72,6 +72,16 @@ _POS_LIM_M = 10000.0
 _RATE_TOL = 1e-6
 
 
+def _position(doc: str):
+    """A position NED (m) within ±10 km."""
+    return param(unit="m", lo=-_POS_LIM_M, hi=_POS_LIM_M, shape=3, doc=doc)
+
+
+def _angle(doc: str):
+    """An angle in degrees, default 0, within ±360."""
+    return param(0.0, unit="deg", lo=-360.0, hi=360.0, doc=doc)
+
+
 def _k(prefix: str, name: str) -> str:
     return f"{prefix}.{name}" if prefix else name
 
@@ -97,11 +107,10 @@ class ControllerRatesConfig:
 class InitialConfig:
     """Initial state: resting on the ground, or flying (hover) at the position."""
 
-    position_ned_m: tuple[float, ...] = param(unit="m", lo=-_POS_LIM_M, hi=_POS_LIM_M, shape=3,
-                                              doc="initial position NED (Down = 0 on the ground)")
+    position_ned_m: tuple[float, ...] = _position("initial position NED (Down = 0 on the ground)")
     velocity_ned_m_s: tuple[float, ...] = param((0.0, 0.0, 0.0), unit="m/s", lo=-50.0, hi=50.0,
                                                 shape=3, doc="initial velocity NED (0 on the ground)")
-    yaw_deg: float = param(0.0, unit="deg", lo=-360.0, hi=360.0, doc="initial heading")
+    yaw_deg: float = _angle("initial heading")
     on_ground: bool = param(False, doc="true: start landed, motors idle; false: start in hover "
                                        "(thrust = weight) at position_ned_m")
 
@@ -143,9 +152,8 @@ class HoverReference(ReferenceBase):
     """Hold a point."""
 
     kind: ClassVar[str] = "hover"
-    position_ned_m: tuple[float, ...] = param(unit="m", lo=-_POS_LIM_M, hi=_POS_LIM_M, shape=3,
-                                              doc="hover point NED")
-    yaw_deg: float = param(0.0, unit="deg", lo=-360.0, hi=360.0, doc="heading")
+    position_ned_m: tuple[float, ...] = _position("hover point NED")
+    yaw_deg: float = _angle("heading")
 
     def validate(self, file=None, prefix=""):
         _check_above_ground(file, _k(prefix, "position_ned_m"), self.position_ned_m)
@@ -156,12 +164,11 @@ class StepReference(ReferenceBase):
     """Hold a point, then jump by ``step_ned_m`` at ``step_t_s`` (no feed-forward)."""
 
     kind: ClassVar[str] = "step"
-    position_ned_m: tuple[float, ...] = param(unit="m", lo=-_POS_LIM_M, hi=_POS_LIM_M, shape=3,
-                                              doc="point before the step, NED")
+    position_ned_m: tuple[float, ...] = _position("point before the step, NED")
     step_ned_m: tuple[float, ...] = param(unit="m", lo=-100.0, hi=100.0, shape=3,
                                           doc="step added at step_t_s, NED")
     step_t_s: float = param(unit="s", lo=0.0, hi=3600.0, doc="time of the step")
-    yaw_deg: float = param(0.0, unit="deg", lo=-360.0, hi=360.0, doc="heading")
+    yaw_deg: float = _angle("heading")
 
     def validate(self, file=None, prefix=""):
         _check_above_ground(file, _k(prefix, "position_ned_m"), self.position_ned_m)
@@ -171,9 +178,8 @@ class StepReference(ReferenceBase):
 
 @dataclass(frozen=True, kw_only=True)
 class WaypointConfig:
-    position_ned_m: tuple[float, ...] = param(unit="m", lo=-_POS_LIM_M, hi=_POS_LIM_M, shape=3,
-                                              doc="waypoint NED")
-    yaw_deg: float = param(0.0, unit="deg", lo=-360.0, hi=360.0, doc="heading at the waypoint")
+    position_ned_m: tuple[float, ...] = _position("waypoint NED")
+    yaw_deg: float = _angle("heading at the waypoint")
     time_s: float = param(unit="s", lo=0.0, hi=3600.0, doc="arrival time (strictly increasing)")
 
     def validate(self, file=None, prefix=""):
@@ -204,16 +210,14 @@ class Figure8Reference(ReferenceBase):
     """Lemniscate of Gerono: x = A sin(phi), y = (A/2) sin(2 phi), with a smooth start."""
 
     kind: ClassVar[str] = "figure8"
-    center_ned_m: tuple[float, ...] = param(unit="m", lo=-_POS_LIM_M, hi=_POS_LIM_M, shape=3,
-                                            doc="centre (crossing point) NED; Down = -altitude")
+    center_ned_m: tuple[float, ...] = _position("centre (crossing point) NED; Down = -altitude")
     amplitude_m: float = param(unit="m", lo=0.05, hi=100.0,
                                doc="half length of the long axis (the width is half of it)")
     period_s: float = param(unit="s", lo=1.0, hi=3600.0, doc="time for one full figure eight")
     ramp_s: float = param(4.0, unit="s", lo=0.0, hi=600.0,
                           doc="smooth start: phase rate blends from 0 to 2 pi/period_s")
-    heading_deg: float = param(0.0, unit="deg", lo=-360.0, hi=360.0,
-                               doc="direction of the long axis (0 = North, 90 = East)")
-    yaw_deg: float = param(0.0, unit="deg", lo=-360.0, hi=360.0, doc="constant heading")
+    heading_deg: float = _angle("direction of the long axis (0 = North, 90 = East)")
+    yaw_deg: float = _angle("constant heading")
 
     def validate(self, file=None, prefix=""):
         _check_above_ground(file, _k(prefix, "center_ned_m"), self.center_ned_m)
@@ -224,16 +228,14 @@ class CircleReference(ReferenceBase):
     """Horizontal circle at constant Down, with a smooth start."""
 
     kind: ClassVar[str] = "circle"
-    center_ned_m: tuple[float, ...] = param(unit="m", lo=-_POS_LIM_M, hi=_POS_LIM_M, shape=3,
-                                            doc="centre NED; Down = -altitude")
+    center_ned_m: tuple[float, ...] = _position("centre NED; Down = -altitude")
     radius_m: float = param(unit="m", lo=0.05, hi=1000.0, doc="radius")
     period_s: float = param(unit="s", lo=1.0, hi=3600.0, doc="time for one lap")
     ramp_s: float = param(4.0, unit="s", lo=0.0, hi=600.0,
                           doc="smooth start: phase rate blends from 0 to 2 pi/period_s")
-    start_angle_deg: float = param(0.0, unit="deg", lo=-360.0, hi=360.0,
-                                   doc="bearing of the start point from the centre (0 = North)")
+    start_angle_deg: float = _angle("bearing of the start point from the centre (0 = North)")
     clockwise: bool = param(True, doc="seen from above (North towards East)")
-    yaw_deg: float = param(0.0, unit="deg", lo=-360.0, hi=360.0, doc="constant heading")
+    yaw_deg: float = _angle("constant heading")
 
     def validate(self, file=None, prefix=""):
         _check_above_ground(file, _k(prefix, "center_ned_m"), self.center_ned_m)

@@ -147,6 +147,17 @@ def predictor_error(S, P, i_hat, i_meas_prev, i_kpred, i_err, F0, F1, F2, x0, x1
 
 
 @kernel
+def predictor_reset(S, i_hat, i_err, x0, x1, x2):
+    """Not adapting: the predictor state is the measurement and its error is zero."""
+    S[i_hat] = x0
+    S[i_hat + 1] = x1
+    S[i_hat + 2] = x2
+    S[i_err] = 0.0
+    S[i_err + 1] = 0.0
+    S[i_err + 2] = 0.0
+
+
+@kernel
 def clip_lambda(lam, P):
     lo = P[P_LMIN]
     hi = P[P_LMAX]
@@ -204,12 +215,7 @@ def attitude_predictor(S, P, param, wx, wy, wz, s_avg, dt, adapt):
     the measurement and nothing is learned (on the ground, disarmed, frozen).
     """
     if not adapt:
-        S[S_W_HAT] = wx
-        S[S_W_HAT + 1] = wy
-        S[S_W_HAT + 2] = wz
-        S[S_E_ATT] = 0.0
-        S[S_E_ATT + 1] = 0.0
-        S[S_E_ATT + 2] = 0.0
+        predictor_reset(S, S_W_HAT, S_E_ATT, wx, wy, wz)
         return
     # forcing over the interval, from the rate at its start (S_W_PREV)
     w0 = S[S_W_PREV]
@@ -360,12 +366,7 @@ def position_predictor(S, P, unified, vx, vy, vz, dt, adapt):
     - both: ``θ̂_Ap' = Γ Proj(diag(v) e / m)``, ``θ̂_d' = Γ Proj(e / m)``.
     """
     if not adapt:
-        S[S_V_HAT] = vx
-        S[S_V_HAT + 1] = vy
-        S[S_V_HAT + 2] = vz
-        S[S_E_POS] = 0.0
-        S[S_E_POS + 1] = 0.0
-        S[S_E_POS + 2] = 0.0
+        predictor_reset(S, S_V_HAT, S_E_POS, vx, vy, vz)
         return
     m = P[P_MASS]
     # forcing over the interval, from the velocity at its start (S_V_PREV)
@@ -374,13 +375,8 @@ def position_predictor(S, P, unified, vx, vy, vz, dt, adapt):
     v2 = S[S_V_PREV + 2]
     # per-rotor collective effectiveness used by the force estimate
     lam = S[S_LAM_ATT:S_LAM_ATT + 4] if unified else S[S_LAM_POS:S_LAM_POS + 4]
-    f0 = 0.0
-    f1 = 0.0
-    f2 = 0.0
-    for i in range(4):
-        f0 += S[S_N_PREV + i] * lam[i]
-        f1 += S[S_N_PREV + 4 + i] * lam[i]
-        f2 += S[S_N_PREV + 8 + i] * lam[i]
+    # the interval's average applied force N λ̂
+    f0, f1, f2 = mat34_vec(S, S_N_PREV, lam[0], lam[1], lam[2], lam[3])
     F0 = (f0 + v0 * S[S_TH_AP_POS] + S[S_TH_D_POS] - P[P_DFV] * v0) / m
     F1 = (f1 + v1 * S[S_TH_AP_POS + 1] + S[S_TH_D_POS + 1] - P[P_DFV + 1] * v1) / m
     F2 = (f2 + v2 * S[S_TH_AP_POS + 2] + S[S_TH_D_POS + 2] - P[P_DFV + 2] * v2) / m + G

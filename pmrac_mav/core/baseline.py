@@ -19,6 +19,14 @@ from .mathk import bodyz_to_attitude, clamp, cross3, mat3_vec, quat_mul
 
 
 @kernel
+def integrate_clamped(S, i, P, i_max, e0, e1, e2, dt):
+    """``x += e dt`` for the integrator ``S[i:i+3]``, each axis clamped to ``±P[i_max + axis]`` (anti-windup)."""
+    S[i] = clamp(S[i] + e0 * dt, -P[i_max], P[i_max])
+    S[i + 1] = clamp(S[i + 1] + e1 * dt, -P[i_max + 1], P[i_max + 1])
+    S[i + 2] = clamp(S[i + 2] + e2 * dt, -P[i_max + 2], P[i_max + 2])
+
+
+@kernel
 def position_loop(S, P, p0, p1, p2, v0, v1, v2, ref, dt, integrate):
     """Thesis (14): baseline force request ``f_c,bl`` (NED, N) into ``S[S_FC_BL]``.
 
@@ -43,9 +51,7 @@ def position_loop(S, P, p0, p1, p2, v0, v1, v2, ref, dt, integrate):
     ey = v1 - (cy + ref[REF_VEL + 1])
     ez = v2 - (cz + ref[REF_VEL + 2])
     if integrate:
-        S[S_XIV] = clamp(S[S_XIV] + ex * dt, -P[P_XIV_MAX], P[P_XIV_MAX])
-        S[S_XIV + 1] = clamp(S[S_XIV + 1] + ey * dt, -P[P_XIV_MAX + 1], P[P_XIV_MAX + 1])
-        S[S_XIV + 2] = clamp(S[S_XIV + 2] + ez * dt, -P[P_XIV_MAX + 2], P[P_XIV_MAX + 2])
+        integrate_clamped(S, S_XIV, P, P_XIV_MAX, ex, ey, ez, dt)
     S[S_FC_BL] = -P[P_KV] * ex - P[P_KIV] * S[S_XIV] + m * ref[REF_ACC]
     S[S_FC_BL + 1] = -P[P_KV + 1] * ey - P[P_KIV + 1] * S[S_XIV + 1] + m * ref[REF_ACC + 1]
     S[S_FC_BL + 2] = -P[P_KV + 2] * ez - P[P_KIV + 2] * S[S_XIV + 2] + m * (ref[REF_ACC + 2] - G)
@@ -135,9 +141,7 @@ def rate_loop(S, P, wx, wy, wz, dt, integrate):
     e1 = wy - wcy
     e2 = wz - wcz
     if integrate:
-        S[S_XIW] = clamp(S[S_XIW] + e0 * dt, -P[P_XIW_MAX], P[P_XIW_MAX])
-        S[S_XIW + 1] = clamp(S[S_XIW + 1] + e1 * dt, -P[P_XIW_MAX + 1], P[P_XIW_MAX + 1])
-        S[S_XIW + 2] = clamp(S[S_XIW + 2] + e2 * dt, -P[P_XIW_MAX + 2], P[P_XIW_MAX + 2])
+        integrate_clamped(S, S_XIW, P, P_XIW_MAX, e0, e1, e2, dt)
     jw0, jw1, jw2 = mat3_vec(P, P_J, wx, wy, wz)
     jd0, jd1, jd2 = mat3_vec(P, P_J, S[S_WC_DOT], S[S_WC_DOT + 1], S[S_WC_DOT + 2])
     c0, c1, c2 = cross3(wcx, wcy, wcz, jw0, jw1, jw2)

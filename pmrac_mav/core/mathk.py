@@ -164,33 +164,31 @@ def mat34T_vec(A, i, x0, x1, x2):
 
 
 @kernel
-def mat4_vec(A, i, x):
-    """``A x`` (a 4-tuple) for the 4×4 matrix at ``A[i:i+16]``; ``x``: 4 indexable values."""
+def _mat4_apply(A, i, row_stride, col_stride, x):
+    """``Σ_j A[i + row_stride k + col_stride j] x_j`` for k = 0..3, summed in j order (a 4-tuple)."""
     c0 = 0.0
     c1 = 0.0
     c2 = 0.0
     c3 = 0.0
     for j in range(4):
-        c0 += A[i + j] * x[j]
-        c1 += A[i + 4 + j] * x[j]
-        c2 += A[i + 8 + j] * x[j]
-        c3 += A[i + 12 + j] * x[j]
+        a = i + col_stride * j
+        c0 += A[a] * x[j]
+        c1 += A[a + row_stride] * x[j]
+        c2 += A[a + 2 * row_stride] * x[j]
+        c3 += A[a + 3 * row_stride] * x[j]
     return c0, c1, c2, c3
+
+
+@kernel
+def mat4_vec(A, i, x):
+    """``A x`` (a 4-tuple) for the 4×4 matrix at ``A[i:i+16]``; ``x``: 4 indexable values."""
+    return _mat4_apply(A, i, 4, 1, x)
 
 
 @kernel
 def mat4T_vec(A, i, x):
     """``Aᵀ x`` (a 4-tuple) for the 4×4 matrix at ``A[i:i+16]``; ``x``: 4 indexable values."""
-    c0 = 0.0
-    c1 = 0.0
-    c2 = 0.0
-    c3 = 0.0
-    for j in range(4):
-        c0 += A[i + 4 * j] * x[j]
-        c1 += A[i + 4 * j + 1] * x[j]
-        c2 += A[i + 4 * j + 2] * x[j]
-        c3 += A[i + 4 * j + 3] * x[j]
-    return c0, c1, c2, c3
+    return _mat4_apply(A, i, 1, 4, x)
 
 
 @kernel

@@ -71,15 +71,17 @@ LinkClosed = TransportClosed
 
 
 # --------------------------------------------------------------------------- samples
+def _t_s(sample) -> float:
+    """The sample's autopilot time in seconds (``t_us`` / 1e6)."""
+    return sample.t_us / 1e6
+
+
 class AttitudeSample(NamedTuple):
     t_us: int
     q: tuple          # (w, x, y, z)
     omega: tuple      # (p, q, r) rad/s, body FRD
     t_rx_s: float = 0.0
-
-    @property
-    def t_s(self) -> float:
-        return self.t_us / 1e6
+    t_s = property(_t_s)
 
 
 class PositionSample(NamedTuple):
@@ -87,10 +89,7 @@ class PositionSample(NamedTuple):
     pos: tuple        # NED, m
     vel: tuple        # NED, m/s
     t_rx_s: float = 0.0
-
-    @property
-    def t_s(self) -> float:
-        return self.t_us / 1e6
+    t_s = property(_t_s)
 
 
 class VehicleStatus(NamedTuple):

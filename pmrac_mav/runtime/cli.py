@@ -111,6 +111,19 @@ def _fail(cmd: str, exc: BaseException) -> int:
     return EXIT_FAIL
 
 
+def _run_injector(cmd: str, go, report) -> int:
+    """Run the coroutine function ``go`` (an injector session); print ``report(result)`` or the
+    one-line error of a refused injection or a dead link."""
+    from .inject import InjectError
+
+    try:
+        result = asyncio.run(go())
+    except (InjectError, OSError) as exc:
+        return _fail(cmd, exc)
+    print(report(result), file=sys.stderr, flush=True)
+    return EXIT_OK
+
+
 def _say(prefix: str, quiet: bool = False):
     if quiet:
         return lambda text: None
@@ -539,7 +552,7 @@ def parse_url_or_fail(url: str) -> None:
 
 
 def cmd_inject(args) -> int:
-    from .inject import InjectError, make_injector
+    from .inject import make_injector
 
     async def go():
         if args.what == "motor":
@@ -562,17 +575,12 @@ def cmd_inject(args) -> int:
 
     _check_inject_args(args)
     key = signing_key_of(args)
-    try:
-        done = asyncio.run(go())
-    except (InjectError, OSError) as exc:
-        return _fail("inject", exc)
-    print(f"inject: {done}", file=sys.stderr, flush=True)
-    return EXIT_OK
+    return _run_injector("inject", go, lambda done: f"inject: {done}")
 
 
 def cmd_profile_play(args) -> int:
     from ..config.scenario import load_scenario
-    from .inject import InjectError, make_injector, play_profile
+    from .inject import make_injector, play_profile
 
     check_number("--timeout", args.timeout, 0.0, 3600.0, lo_open=True)
     check_number("--delay", args.delay, 0.0, 1e6)
@@ -587,12 +595,8 @@ def cmd_profile_play(args) -> int:
             return await play_profile(sc.events, inj, start=args.start, delay_s=delay,
                                       say=_say("profile", args.quiet))
 
-    try:
-        n = asyncio.run(go())
-    except (InjectError, OSError) as exc:
-        return _fail("profile play", exc)
-    print(f"profile: {sc.name}: {len(sc.events)} events played, {n} updates sent", file=sys.stderr, flush=True)
-    return EXIT_OK
+    return _run_injector("profile play", go,
+                         lambda n: f"profile: {sc.name}: {len(sc.events)} events played, {n} updates sent")
 
 
 def _add_connect(p, default, suppress: bool = False) -> None:

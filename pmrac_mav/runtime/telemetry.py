@@ -69,13 +69,11 @@ class SampleGate:
         q1, q2, q3, q4 = q
         w1, w2, w3 = omega
         if not math.isfinite(q1 + q2 + q3 + q4 + w1 + w2 + w3):  # NaN/inf propagate through the sum
-            self.counters["rejected_nonfinite"] += 1
-            return INVALID
+            return self._reject("rejected_nonfinite")
         n = math.sqrt(q1 * q1 + q2 * q2 + q3 * q3 + q4 * q4)
         lim = self.cfg.max_rate_rad_s
         if abs(n - 1.0) > 0.1 or abs(w1) > lim or abs(w2) > lim or abs(w3) > lim:
-            self.counters["rejected_range"] += 1
-            return INVALID
+            return self._reject("rejected_range")
         verdict = self._clock(t, self.t_att, self._att, "att", wall)
         if verdict in (NEW, RESET):
             self.t_att = t
@@ -84,16 +82,19 @@ class SampleGate:
     def position(self, pos, vel, t: float, wall: float) -> str:
         """As :meth:`attitude`, for a position sample (``t_pos``)."""
         if not math.isfinite(sum(pos) + sum(vel)):
-            self.counters["rejected_nonfinite"] += 1
-            return INVALID
+            return self._reject("rejected_nonfinite")
         lim_p, lim_v = self.cfg.max_pos_m, self.cfg.max_vel_m_s
         if any(abs(c) > lim_p for c in pos) or any(abs(c) > lim_v for c in vel):
-            self.counters["rejected_range"] += 1
-            return INVALID
+            return self._reject("rejected_range")
         verdict = self._clock(t, self.t_pos, self._pos, "pos", wall)
         if verdict in (NEW, RESET):
             self.t_pos = t
         return verdict
+
+    def _reject(self, counter: str) -> str:
+        """Count a rejected sample under ``counter``; the verdict is :data:`INVALID`."""
+        self.counters[counter] += 1
+        return INVALID
 
     def _clock(self, t: float, last: float | None, evidence: _ClockEvidence, what: str, wall: float) -> str:
         if last is None or t > last:
