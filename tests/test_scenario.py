@@ -69,6 +69,11 @@ def event(body: str) -> str:
     return BASE + "\n[[events]]\n" + body + "\n"
 
 
+def expect_event_error(tmp_path: Path, body: str, key: str, *fragments: str) -> ConfigError:
+    """:func:`expect_error` for the base scenario with one ``[[events]]`` table ``body``."""
+    return expect_event_error(tmp_path, body, key, *fragments)
+
+
 # --------------------------------------------------------------------------- bundled files
 def test_bundled_set_is_complete():
     names = {p.stem for p in BUNDLED}
@@ -260,52 +265,52 @@ def test_controller_path(tmp_path):
 
 
 def test_bad_event_type(tmp_path):
-    expect_error(tmp_path, event('t_s = 1.0\ntype = "explode"'), "events[0].type",
-                 "'explode' is not one of", "rotor", "motor_off", "wind", "gust", "payload")
-    expect_error(tmp_path, event("t_s = 1.0"), "events[0].type", "required key is missing")
+    expect_event_error(tmp_path, 't_s = 1.0\ntype = "explode"', "events[0].type",
+                       "'explode' is not one of", "rotor", "motor_off", "wind", "gust", "payload")
+    expect_event_error(tmp_path, "t_s = 1.0", "events[0].type", "required key is missing")
 
 
 def test_motor_out_of_range(tmp_path):
-    expect_error(tmp_path, event('t_s = 1.0\ntype = "rotor"\nmotor = 5\nefficiency = 0.8'),
-                 "events[0].motor", "value 5 out of range", "[1, 4]")
-    expect_error(tmp_path, event('t_s = 1.0\ntype = "motor_off"\nmotor = 0'),
-                 "events[0].motor", "[1, 4]")
+    expect_event_error(tmp_path, 't_s = 1.0\ntype = "rotor"\nmotor = 5\nefficiency = 0.8',
+                       "events[0].motor", "value 5 out of range", "[1, 4]")
+    expect_event_error(tmp_path, 't_s = 1.0\ntype = "motor_off"\nmotor = 0',
+                       "events[0].motor", "[1, 4]")
 
 
 def test_efficiency_out_of_range(tmp_path):
-    expect_error(tmp_path, event('t_s = 1.0\ntype = "rotor"\nmotor = 3\nefficiency = 1.5'),
-                 "events[0].efficiency", "value 1.5 out of range", "[0, 1]")
+    expect_event_error(tmp_path, 't_s = 1.0\ntype = "rotor"\nmotor = 3\nefficiency = 1.5',
+                       "events[0].efficiency", "value 1.5 out of range", "[0, 1]")
 
 
 def test_event_index_in_key(tmp_path):
     body = ('t_s = 1.0\ntype = "rotor"\nmotor = 3\nefficiency = 0.8\n'
             '[[events]]\nt_s = 2.0\ntype = "rotor"\nmotor = 3\nefficiency = 0.8\nramp_s = -1.0')
-    expect_error(tmp_path, event(body), "events[1].ramp_s", "out of range", "[0, 600] s")
+    expect_event_error(tmp_path, body, "events[1].ramp_s", "out of range", "[0, 600] s")
 
 
 def test_event_key_of_other_type(tmp_path):
     body = 't_s = 1.0\ntype = "wind"\nspeed_m_s = 3.0\nfrom_deg = 270.0\nefficiency = 0.8'
-    expect_error(tmp_path, event(body), "events[0].efficiency",
-                 "unknown key for a 'wind' event", "from_deg", "turbulence_m_s")
-    expect_error(tmp_path, event('t_s = 1.0\ntype = "motor_off"\nmotor = 1\nefficiency = 0.0'),
-                 "events[0].efficiency", "unknown key for a 'motor_off' event")
+    expect_event_error(tmp_path, body, "events[0].efficiency",
+                       "unknown key for a 'wind' event", "from_deg", "turbulence_m_s")
+    expect_event_error(tmp_path, 't_s = 1.0\ntype = "motor_off"\nmotor = 1\nefficiency = 0.0',
+                       "events[0].efficiency", "unknown key for a 'motor_off' event")
 
 
 def test_event_after_end(tmp_path):
-    expect_error(tmp_path, event('t_s = 25.0\ntype = "motor_off"\nmotor = 1'),
-                 "events[0].t_s", "after the end", "duration_s = 20")
-    expect_error(tmp_path, event('t_s = -1.0\ntype = "motor_off"\nmotor = 1'),
-                 "events[0].t_s", "out of range", "[0, 3600] s")
+    expect_event_error(tmp_path, 't_s = 25.0\ntype = "motor_off"\nmotor = 1',
+                       "events[0].t_s", "after the end", "duration_s = 20")
+    expect_event_error(tmp_path, 't_s = -1.0\ntype = "motor_off"\nmotor = 1',
+                       "events[0].t_s", "out of range", "[0, 3600] s")
 
 
 def test_wind_event_forms(tmp_path):
-    expect_error(tmp_path, event('t_s = 1.0\ntype = "wind"\nspeed_m_s = 3.0'),
-                 "events[0].from_deg", "speed_m_s", "[0, 360] deg")
-    expect_error(tmp_path, event('t_s = 1.0\ntype = "wind"'), "events[0].mean_ned_m_s", "speed_m_s")
+    expect_event_error(tmp_path, 't_s = 1.0\ntype = "wind"\nspeed_m_s = 3.0',
+                       "events[0].from_deg", "speed_m_s", "[0, 360] deg")
+    expect_event_error(tmp_path, 't_s = 1.0\ntype = "wind"', "events[0].mean_ned_m_s", "speed_m_s")
     body = 't_s = 1.0\ntype = "wind"\nspeed_m_s = 3.0\nfrom_deg = 270.0\nmean_ned_m_s = [0.0, 3.0, 0.0]'
-    expect_error(tmp_path, event(body), "events[0].mean_ned_m_s", "not both")
-    expect_error(tmp_path, event('t_s = 1.0\ntype = "wind"\nspeed_m_s = 3.0\nfrom_deg = 400.0'),
-                 "events[0].from_deg", "[0, 360] deg")
+    expect_event_error(tmp_path, body, "events[0].mean_ned_m_s", "not both")
+    expect_event_error(tmp_path, 't_s = 1.0\ntype = "wind"\nspeed_m_s = 3.0\nfrom_deg = 400.0',
+                       "events[0].from_deg", "[0, 360] deg")
     s = load_text(tmp_path, event('t_s = 1.0\ntype = "wind"\nmean_ned_m_s = [1.0, -2.0, 0.5]'), "ok.toml")
     np.testing.assert_allclose(wind_mean_ned(s.events[0]), [1.0, -2.0, 0.5])
 

@@ -82,6 +82,11 @@ def _angle(doc: str):
     return param(0.0, unit="deg", lo=-360.0, hi=360.0, doc=doc)
 
 
+def _smooth_start():
+    """The ramp of a periodic reference's phase rate."""
+    return param(4.0, unit="s", lo=0.0, hi=600.0, doc="smooth start: phase rate blends from 0 to 2 pi/period_s")
+
+
 def _k(prefix: str, name: str) -> str:
     return f"{prefix}.{name}" if prefix else name
 
@@ -142,9 +147,15 @@ class CrashConfig:
 @dataclass(frozen=True, kw_only=True)
 class ReferenceBase:
     kind: ClassVar[str] = ""
+    above_ground: ClassVar[tuple[str, ...]] = ()
+    """The position fields (NED) that must not be below the ground."""
     takeoff_s: float = param(4.0, unit="s", lo=0.5, hi=120.0,
                              doc="only if initial.on_ground: minimum-jerk climb to the reference "
                                  "start; reference times then count from its end")
+
+    def validate(self, file=None, prefix=""):
+        for name in self.above_ground:
+            _check_above_ground(file, _k(prefix, name), getattr(self, name))
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -152,11 +163,9 @@ class HoverReference(ReferenceBase):
     """Hold a point."""
 
     kind: ClassVar[str] = "hover"
+    above_ground: ClassVar[tuple[str, ...]] = ("position_ned_m",)
     position_ned_m: tuple[float, ...] = _position("hover point NED")
     yaw_deg: float = _angle("heading")
-
-    def validate(self, file=None, prefix=""):
-        _check_above_ground(file, _k(prefix, "position_ned_m"), self.position_ned_m)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -172,7 +181,7 @@ class StepReference(ReferenceBase):
 
     def validate(self, file=None, prefix=""):
         _check_above_ground(file, _k(prefix, "position_ned_m"), self.position_ned_m)
-        after = [p + s for p, s in zip(self.position_ned_m, self.step_ned_m)]
+        after = [p + d for p, d in zip(self.position_ned_m, self.step_ned_m)]
         _check_above_ground(file, _k(prefix, "step_ned_m"), after)
 
 
@@ -210,17 +219,14 @@ class Figure8Reference(ReferenceBase):
     """Lemniscate of Gerono: x = A sin(phi), y = (A/2) sin(2 phi), with a smooth start."""
 
     kind: ClassVar[str] = "figure8"
+    above_ground: ClassVar[tuple[str, ...]] = ("center_ned_m",)
     center_ned_m: tuple[float, ...] = _position("centre (crossing point) NED; Down = -altitude")
     amplitude_m: float = param(unit="m", lo=0.05, hi=100.0,
                                doc="half length of the long axis (the width is half of it)")
     period_s: float = param(unit="s", lo=1.0, hi=3600.0, doc="time for one full figure eight")
-    ramp_s: float = param(4.0, unit="s", lo=0.0, hi=600.0,
-                          doc="smooth start: phase rate blends from 0 to 2 pi/period_s")
+    ramp_s: float = _smooth_start()
     heading_deg: float = _angle("direction of the long axis (0 = North, 90 = East)")
     yaw_deg: float = _angle("constant heading")
-
-    def validate(self, file=None, prefix=""):
-        _check_above_ground(file, _k(prefix, "center_ned_m"), self.center_ned_m)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -228,17 +234,14 @@ class CircleReference(ReferenceBase):
     """Horizontal circle at constant Down, with a smooth start."""
 
     kind: ClassVar[str] = "circle"
+    above_ground: ClassVar[tuple[str, ...]] = ("center_ned_m",)
     center_ned_m: tuple[float, ...] = _position("centre NED; Down = -altitude")
     radius_m: float = param(unit="m", lo=0.05, hi=1000.0, doc="radius")
     period_s: float = param(unit="s", lo=1.0, hi=3600.0, doc="time for one lap")
-    ramp_s: float = param(4.0, unit="s", lo=0.0, hi=600.0,
-                          doc="smooth start: phase rate blends from 0 to 2 pi/period_s")
+    ramp_s: float = _smooth_start()
     start_angle_deg: float = _angle("bearing of the start point from the centre (0 = North)")
     clockwise: bool = param(True, doc="seen from above (North towards East)")
     yaw_deg: float = _angle("constant heading")
-
-    def validate(self, file=None, prefix=""):
-        _check_above_ground(file, _k(prefix, "center_ned_m"), self.center_ned_m)
 
 
 REFERENCE_KINDS: dict[str, type] = {
