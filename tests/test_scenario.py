@@ -71,7 +71,7 @@ def event(body: str) -> str:
 
 def expect_event_error(tmp_path: Path, body: str, key: str, *fragments: str) -> ConfigError:
     """:func:`expect_error` for the base scenario with one ``[[events]]`` table ``body``."""
-    return expect_event_error(tmp_path, body, key, *fragments)
+    return expect_error(tmp_path, event(body), key, *fragments)
 
 
 # --------------------------------------------------------------------------- bundled files
