@@ -320,30 +320,39 @@ def truth_on_scenario_time(truth: dict, t_end_s: float) -> tuple[np.ndarray, np.
     return s[m], pos
 
 
+def tracking_summary(sc, truth: dict, t: np.ndarray, pos: np.ndarray, scen_s: float) -> dict:
+    """Tracking metrics of a flown scenario from its truth log on scenario time (``t``, ``pos`` of
+    :func:`truth_on_scenario_time`, not empty): the keys of INTERFACES §5 that ``pmrac-mav sim``
+    reports (peak/RMS error, post-event peak, settling time) and the final true efficiencies."""
+    from ..sim.metrics import SETTLE_BAND_M, settle_time
+
+    err = pos - scenario_reference(sc).sample(t)[:, 0:3]
+    norm = np.linalg.norm(err, axis=1)
+    times = sorted({e.t_s for e in sc.events})
+    first, last = (times[0], times[-1]) if times else (None, None)
+    m = np.isfinite(truth["scenario_t_s"]) & (truth["scenario_t_s"] <= scen_s + 1e-6)
+    return {
+        "pos_err_peak_m": float(norm.max()),
+        "pos_err_rms_m": float(np.sqrt(np.mean(norm ** 2))),
+        "pos_err_peak_ned_m": np.abs(err).max(axis=0).tolist(),
+        "post_event_peak_m": (float(norm[t >= first].max()) if first is not None and np.any(t >= first)
+                              else None),
+        "settle_s": settle_time(t, norm, last if last is not None else 0.0, SETTLE_BAND_M),
+        "lambda_true_final": [float(truth[f"lambda_true_{i}"][m][-1]) for i in range(1, 5)],
+    }
+
+
 def summarise(sc, truth_path: Path, scen_s: float, cst: dict, sst: dict, *, controller: str,
               lockstep: bool) -> dict:
     """The ``fly`` summary: metrics on scenario time from the truth log, plus process figures."""
-    from ..sim.metrics import SETTLE_BAND_M, settle_time
-
     truth = read_truth(truth_path) if Path(truth_path).is_file() else {}
     t, pos = truth_on_scenario_time(truth, scen_s)
     out: dict = {"scenario": sc.name, "controller": controller, "clock": "lockstep" if lockstep else "real time",
                  "output": cst.get("output"), "layers": cst.get("layers"),
                  "duration_s": float(t[-1]) if t.size else 0.0}
     if t.size:
-        traj = scenario_reference(sc)
-        ref = traj.sample(t)[:, 0:3]
-        err = pos - ref
-        norm = np.linalg.norm(err, axis=1)
-        times = sorted({e.t_s for e in sc.events})
-        first, last = (times[0], times[-1]) if times else (None, None)
-        out.update(pos_err_peak_m=float(norm.max()), pos_err_rms_m=float(np.sqrt(np.mean(norm ** 2))),
-                   pos_err_peak_ned_m=np.abs(err).max(axis=0).tolist(),
-                   post_event_peak_m=(float(norm[t >= first].max()) if first is not None and np.any(t >= first)
-                                      else None),
-                   settle_s=settle_time(t, norm, last if last is not None else 0.0, SETTLE_BAND_M))
+        out.update(tracking_summary(sc, truth, t, pos, scen_s))
         m = np.isfinite(truth["scenario_t_s"]) & (truth["scenario_t_s"] <= scen_s + 1e-6)
-        out["lambda_true_final"] = [float(truth[f"lambda_true_{i}"][m][-1]) for i in range(1, 5)]
         modes = truth["mode"][m]
         out["crashed"] = bool(sst.get("crashed", False))
         out["left_offboard"] = bool(np.any(modes[np.isfinite(truth["scenario_t_s"][m])] != "OFFBOARD"))
