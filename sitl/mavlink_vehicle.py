@@ -126,6 +126,11 @@ FORWARDED = frozenset({"NAMED_VALUE_FLOAT", "NAMED_VALUE_INT", "DEBUG_FLOAT_ARRA
                        "DEBUG", "STATUSTEXT"})
 """Messages from other components that are forwarded to the other links (PX4 MAV_x_FORWARD)."""
 
+def _view(get, doc: str) -> property:
+    """A read-only property of the vehicle that reads one of its parts."""
+    return property(get, doc=doc)
+
+
 class MavlinkVehicle:
     """A PX4 impersonation around a :class:`sitl.plant.Plant` (see module docstring).
 
@@ -175,29 +180,12 @@ class MavlinkVehicle:
     def commander(self):
         return self.core.commander
 
-    @property
-    def t_s(self) -> float:
-        return self.plant.t_s
-
-    @property
-    def armed(self) -> bool:
-        return self.commander.armed
-
-    @property
-    def custom_mode(self) -> int:
-        return self.commander.custom_mode
-
-    @property
-    def mode_name(self) -> str:
-        return px4_mode_name(self.commander.custom_mode)
-
-    @property
-    def failsafe(self) -> bool:
-        return self.commander.failsafe
-
-    @property
-    def motor_cmd(self) -> np.ndarray:
-        return self.core.motor_cmd
+    t_s = _view(lambda self: self.plant.t_s, "plant time (s)")
+    armed = _view(lambda self: self.commander.armed, "armed (commander)")
+    custom_mode = _view(lambda self: self.commander.custom_mode, "PX4 custom mode (commander)")
+    mode_name = _view(lambda self: px4_mode_name(self.commander.custom_mode), "PX4 mode name")
+    failsafe = _view(lambda self: self.commander.failsafe, "in failsafe (commander)")
+    motor_cmd = _view(lambda self: self.core.motor_cmd, "normalised motor commands (the core's array)")
 
     @property
     def _streams(self):
