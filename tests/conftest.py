@@ -54,18 +54,12 @@ def controller_config():
 
 def stop_process(p, timeout_s: float = 30.0):
     """End a child process the test started, by its PID: SIGTERM, then SIGKILL if it does not
-    exit within ``timeout_s``. Returns its exit code."""
-    import os
+    exit within ``timeout_s`` (:func:`pmrac_mav.runtime.fly.stop_child`). Returns its exit code."""
     import signal
-    import subprocess
 
-    if p.poll() is None:
-        os.kill(p.pid, signal.SIGTERM)
-        try:
-            p.wait(timeout_s)
-        except subprocess.TimeoutExpired:
-            os.kill(p.pid, signal.SIGKILL)
-            p.wait(timeout_s)
+    from pmrac_mav.runtime.fly import stop_child
+
+    stop_child(p, signal.SIGTERM, timeout_s)
     return p.returncode
 
 

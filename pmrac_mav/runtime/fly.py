@@ -65,6 +65,20 @@ class FlightResult:
     sitl_stats: dict = field(default_factory=dict)
 
 
+def stop_child(p: subprocess.Popen, sig=signal.SIGINT, wait_s: float = STOP_WAIT_S) -> None:
+    """End a child process we started, by its PID: ``sig`` first, SIGKILL if it does not exit
+    within ``wait_s``; a process already gone is fine."""
+    if p.poll() is None:
+        try:
+            os.kill(p.pid, sig)
+            p.wait(wait_s)
+        except subprocess.TimeoutExpired:
+            os.kill(p.pid, signal.SIGKILL)
+            p.wait(wait_s)
+        except ProcessLookupError:
+            pass
+
+
 class _Child:
     """One child process, output to a file, ended by PID."""
 
@@ -85,15 +99,7 @@ class _Child:
 
     def stop(self, sig=signal.SIGINT, wait_s: float = STOP_WAIT_S) -> int:
         """End the process: ``sig`` first, SIGKILL if it does not exit within ``wait_s``."""
-        if self.p.poll() is None:
-            try:
-                os.kill(self.p.pid, sig)
-                self.p.wait(wait_s)
-            except subprocess.TimeoutExpired:
-                os.kill(self.p.pid, signal.SIGKILL)
-                self.p.wait(wait_s)
-            except ProcessLookupError:
-                pass
+        stop_child(self.p, sig, wait_s)
         self._fh.close()
         return self.p.wait()
 
