@@ -30,11 +30,11 @@ from pmrac_mav.link.transport import (
     PX4_MAIN_AUTO, PX4_MAIN_MANUAL, PX4_MAIN_OFFBOARD, PX4_MAIN_POSCTL, PX4_MAIN_STABILIZED, PX4_MODE_HOLD,
     PX4_MODE_LAND, PX4_MODE_OFFBOARD, PX4_MODE_TAKEOFF, mavlink, px4_custom_mode, px4_mode, px4_mode_name,
 )
+from pmrac_mav.core.mathk import euler
 from pmrac_mav.model.effectiveness import thrust_to_command
 
 from .dynamics import CRASH_REASONS, W_IMPACT_MAX, crash_check
 from .hold_controller import LAND_SPEED_M_S, TAKEOFF_SPEED_M_S, HoldController
-from .streams import euler
 
 M = mavlink
 

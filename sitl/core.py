@@ -34,6 +34,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from pmrac_mav.core.allocation import thrust_curve
+from pmrac_mav.core.mathk import euler
 from pmrac_mav.link.transport import AUTOPILOT_COMPONENT_ID, PX4_MODE_OFFBOARD, mavlink
 from pmrac_mav.model.effectiveness import command_to_thrust
 from pmrac_mav.model.wind import horizontal_wind
@@ -43,7 +44,7 @@ from .params import PARAM_SPECS, Params
 from .plant import advance
 from .rate_control import RATE_LOOP_HZ, RateController
 from .sensors import M_OMEGA
-from .streams import PREARM_CHECK, SENSORS, euler
+from .streams import PREARM_CHECK, SENSORS
 from .timeline import TimelinePlayer
 from .truth_log import TruthLog
 from .wind import wind_from_speed_dir

@@ -22,7 +22,7 @@ import time
 from dataclasses import dataclass
 from typing import Callable
 
-from pmrac_mav.core.mathk import quat_to_euler
+from pmrac_mav.core.mathk import euler
 from pmrac_mav.link.transport import _info as msg_info, mavlink
 
 M = mavlink
@@ -45,11 +45,6 @@ PREARM_CHECK = M.MAV_SYS_STATUS_PREARM_CHECK
 BATTERY_CELLS = 4
 BATTERY_CELL_V = 4.05
 """The simulated battery: a 4S pack that neither drains nor sags (16.2 V, 100 %)."""
-
-
-def euler(q) -> tuple[float, float, float]:
-    """(roll, pitch, yaw) in rad of q = [w, x, y, z] (the project's one conversion)."""
-    return quat_to_euler(float(q[0]), float(q[1]), float(q[2]), float(q[3]))
 
 
 def _ms(t: float) -> int:

@@ -7,9 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
+from pmrac_mav.core.mathk import euler
 from pmrac_mav.sim.log import NED, ROTORS
-
-from .streams import euler
 
 TRUTH_LOG_COLUMNS = (["t_s", "armed", "mode"] + [f"pos_{a}" for a in NED] + [f"vel_{a}" for a in NED]
                      + ["roll", "pitch", "yaw", "qw", "qx", "qy", "qz", "omega_x", "omega_y", "omega_z"]

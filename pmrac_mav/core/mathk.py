@@ -115,6 +115,12 @@ def quat_to_euler(w, x, y, z):
     return roll, pitch, yaw
 
 
+def euler(q) -> tuple[float, float, float]:
+    """(roll, pitch, yaw) in rad of ``q = [w, x, y, z]`` from Python (the project's one conversion,
+    :func:`quat_to_euler`)."""
+    return quat_to_euler(float(q[0]), float(q[1]), float(q[2]), float(q[3]))
+
+
 @kernel
 def clamp(x, lo, hi):
     if x < lo:

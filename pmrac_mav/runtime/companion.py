@@ -89,6 +89,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..config.scenario import HoverReference, InitialConfig
+from ..core.mathk import euler as _euler
 from ..core.mathk import quat_to_euler
 from ..link.autopilot import (
     AckResult, ActuatorStatus, AttitudeSample, AutopilotLink, Command, CommandAck, CommandKind, EstimateValues,
@@ -222,11 +223,6 @@ def rates_thrust(ctrl) -> tuple[tuple, float]:
     w = tuple(float(v) for v in ctrl.rate_setpoint)
     thrust = min(max(ctrl.collective_thrust_n / (4.0 * ctrl.rotor_thrust_max_n), 0.0), 1.0)
     return w, thrust
-
-
-def _euler(q) -> tuple[float, float, float]:
-    """(roll, pitch, yaw) in rad of q = [w, x, y, z] (the project's one conversion)."""
-    return quat_to_euler(float(q[0]), float(q[1]), float(q[2]), float(q[3]))
 
 
 class _Warnings:
