@@ -466,7 +466,7 @@ def test_companion_log_as_ulog(tmp_path):
     log = CompanionLog(None, {"source": "test"}, ulog=tmp_path / "c.ulg")
     for k in range(3):
         log.write({"t_s": 1.0 + 0.02 * k, "pos_n": 0.1 * k, "pos_d": -2.0, "lambda_hat_3": 0.8, "armed": True,
-                   "cmd_1": 0.5, "safety_hold": False})
+                   "motor_cmd_1": 0.5, "safety_hold": False})
     log.event("phase flying -> safety_hold: test", "WARNING")
     log.close()
     u = ULog(str(tmp_path / "c.ulg"))

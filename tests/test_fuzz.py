@@ -271,7 +271,7 @@ def fly_under_attack(tmp_path: Path, signing: bool) -> dict:
     attacked = [r for r in rows if t_attack0 <= float(r["t_s"]) <= t_attack1]
     dev = max(float(np.linalg.norm(position(r) - HOVER_NED)) for r in attacked)
     crows = read_rows(comp_log)
-    cmds = np.array([[float(r[f"cmd_{i}"]) for i in range(1, 5)] for r in crows])
+    cmds = np.array([[float(r[f"motor_cmd_{i}"]) for i in range(1, 5)] for r in crows])
     result = {
         "signing": signing, "alive_after_attack": alive, "exit_codes": codes, "sent": attacker.sent,
         "kinds": attacker.kinds, "captured_for_replay": len(attacker.captured), "attack_wall_s": attack_wall_s,

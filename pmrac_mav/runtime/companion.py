@@ -762,7 +762,7 @@ class CompanionCore:
         for i in range(4):
             row[f"thrust_cmd_{i + 1}"] = thrust[i]
             row[f"lambda_hat_{i + 1}"] = est.lambda_hat[i]
-            row[f"cmd_{i + 1}"] = self._cmd_sent[i]
+            row[f"motor_cmd_{i + 1}"] = self._cmd_sent[i]
         for i, a in enumerate("ned"):
             row[f"theta_d_pos_{a}"] = est.theta_d_pos_n[i]
             row[f"e_pos_{a}"] = est.e_pos_m_s[i]
@@ -771,7 +771,7 @@ class CompanionCore:
             row[f"e_att_{a}"] = est.e_att_rad_s[i]
             row[f"omega_{a}"] = self._w[i]
         for i, a in enumerate("wxyz"):
-            row[f"q_{a}"] = self._q[i]
+            row[f"q{a}"] = self._q[i]
         row["saturated"] = float(self.ctrl.saturated) if hasattr(self.ctrl, "saturated") else math.nan
         self.log.write(row)
 

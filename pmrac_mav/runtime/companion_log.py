@@ -19,13 +19,17 @@ class CompanionLog:
     ``thrust_act_*``, ``lambda_true_*`` and ``wind_*`` are NaN.
     """
 
-    EXTRA = ("cmd_1", "cmd_2", "cmd_3", "cmd_4", "armed", "offboard", "flying", "safety_hold",
-             "rejected", "q_w", "q_x", "q_y", "q_z", "omega_x", "omega_y", "omega_z", "adaptation_frozen")
+    EXTRA = ("motor_cmd_1", "motor_cmd_2", "motor_cmd_3", "motor_cmd_4", "armed", "offboard", "flying",
+             "safety_hold", "rejected", "qw", "qx", "qy", "qz", "omega_x", "omega_y", "omega_z",
+             "adaptation_frozen")
+    """Companion columns, named as the SITL's truth log names them (:data:`sitl.truth_log.TRUTH_LOG_COLUMNS`:
+    ``motor_cmd_i`` normalised 0..1, ``qw..qz``, ``omega_*`` rad/s FRD)."""
     ULOG_EXTRA = {"pmrac_companion": [
-        ("cmd", "float", ("cmd_1", "cmd_2", "cmd_3", "cmd_4")), ("armed", "uint8_t", ("armed",)),
+        ("cmd", "float", ("motor_cmd_1", "motor_cmd_2", "motor_cmd_3", "motor_cmd_4")),
+        ("armed", "uint8_t", ("armed",)),
         ("offboard", "uint8_t", ("offboard",)), ("flying", "uint8_t", ("flying",)),
         ("safety_hold", "uint8_t", ("safety_hold",)), ("adaptation_frozen", "uint8_t", ("adaptation_frozen",)),
-        ("rejected", "uint32_t", ("rejected",)), ("q", "float", ("q_w", "q_x", "q_y", "q_z")),
+        ("rejected", "uint32_t", ("rejected",)), ("q", "float", ("qw", "qx", "qy", "qz")),
         ("omega", "float", ("omega_x", "omega_y", "omega_z"))]}
     FLUSH_EVERY_S = 0.5
 

@@ -58,8 +58,11 @@ COLUMN_ALIASES: dict[str, str] = {
     **{f"wind_{a}_m_s": f"wind_{a}" for a in NED},
     **{f"lambda_{i}": f"lambda_true_{i}" for i in ROTORS},
     **{f"thrust_{i}_n": f"thrust_act_{i}" for i in ROTORS},
+    **{f"cmd_{i}": f"motor_cmd_{i}" for i in ROTORS},
+    **{f"q_{a}": f"q{a}" for a in "wxyz"},
 }
-"""Names used by earlier SITL truth logs -> the vocabulary of :data:`LOG_COLUMNS`."""
+"""Names used by earlier SITL truth logs and companion logs -> the one vocabulary (:data:`LOG_COLUMNS`,
+and the truth log's ``motor_cmd_i``, ``qw..qz``)."""
 SUFFIXES = (".csv", ".npz", ".ulg")
 
 # first column of each block of LOG_COLUMNS (compile-time constants of log_row)
