@@ -111,7 +111,8 @@ def moment_map(vehicle) -> np.ndarray:
 
 
 def plant_params(vehicle, ground_z_m: float = 0.0) -> np.ndarray:
-    """Flat parameter vector for the kernels (layout: the ``PL_*`` constants; the controller's own parameter vector is :mod:`pmrac_mav.core.layout`'s ``P_*``).
+    """Flat parameter vector for the kernels (layout: the ``PL_*`` constants; the controller's
+    own parameter vector is :mod:`pmrac_mav.core.layout`'s ``P_*``).
 
     Pure function of the vehicle; rebuild it (and copy it into the live array
     in place, ``prm[:] = plant_params(...)``) to change mass or inertia in flight.
