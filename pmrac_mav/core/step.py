@@ -16,8 +16,8 @@ from .adaptive import attitude_predictor, position_predictor, combine_hierarchic
 from .allocation import allocate, sherman_morrison_setup, thrust_to_command
 from .baseline import attitude_loop, desired_attitude, limit_force, position_loop, rate_loop
 from .layout import (
-    ARCH_BASELINE, ARCH_HIERARCHICAL, ARCH_UNIFIED, REF_YAW, P_ALLOC_LMIN, P_ARCH, P_CANCEL_W, P_DT_MAX, P_DT_MIN, P_FMAX, P_PARAM,
-    P_TAU_M, P_THR_FAC, P_TMAX, PARAM_DIAGONAL,
+    ARCH_BASELINE, ARCH_HIERARCHICAL, ARCH_UNIFIED, P_ALLOC_LMIN, P_ARCH, P_CANCEL_W, P_DT_MAX, P_DT_MIN, P_FMAX, P_PARAM,
+    P_TAU_M, P_THR_FAC, P_TMAX, PARAM_DIAGONAL, REF_YAW,
     S_ALLOC_STATIC, S_ARMED, S_CMD, S_FC, S_FC_BL, S_FROZEN, S_LAM_ALLOC, S_LAM_ATT, S_LAM_HAT, S_LAM_POS, S_LANDED, S_NACC,
     S_NACC_T, S_N_PREV, S_REF, S_REJECTED, S_SATURATED, S_SAVG, S_SLAG, S_T_INNER, S_T_OUTER, S_TAU,
     S_TC, S_TH_AP_ATT, S_TH_AP_POS, S_TH_D_ATT, S_TH_D_POS, S_THD_POS_F, S_U, S_V_PREV, S_W_PREV, S_XIV, S_XIW,
