@@ -65,6 +65,17 @@ class FlightResult:
     sitl_stats: dict = field(default_factory=dict)
 
 
+def output_dir(log_dir, prefix: str) -> tuple[tempfile.TemporaryDirectory | None, Path]:
+    """Where a flight writes its logs: ``log_dir`` (created), or a temporary directory named
+    ``prefix...`` when None (returned too, so the caller can clean it up)."""
+    if log_dir is None:
+        tmp = tempfile.TemporaryDirectory(prefix=prefix)
+        return tmp, Path(tmp.name)
+    out = Path(log_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    return None, out
+
+
 def stop_child(p: subprocess.Popen, sig=signal.SIGINT, wait_s: float = STOP_WAIT_S) -> None:
     """End a child process we started, by its PID: ``sig`` first, SIGKILL if it does not exit
     within ``wait_s``; a process already gone is fine."""
@@ -148,13 +159,7 @@ def fly(scenario_path: str | Path, *, controller: str = DEFAULT_CONTROLLER, lock
     scen_s, flight_s = flight_span(sc, duration_s)
     if gcs_url:
         parse_url(gcs_url)
-    tmp = None
-    if log_dir is None:
-        tmp = tempfile.TemporaryDirectory(prefix="pmrac-fly-")
-        out = Path(tmp.name)
-    else:
-        out = Path(log_dir)
-        out.mkdir(parents=True, exist_ok=True)
+    tmp, out = output_dir(log_dir, "pmrac-fly-")
     truth, comp_log = out / "truth.csv", out / "companion.csv"
     sitl_stats, comp_stats = out / "sitl_stats.json", out / "companion_stats.json"
     for f in (truth, comp_log, sitl_stats, comp_stats):
