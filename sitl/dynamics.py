@@ -161,11 +161,7 @@ def quat_from_yaw(yaw_rad: float) -> np.ndarray:
 def rotation_ned_frd(q_wxyz) -> np.ndarray:
     """R_ned_frd (3x3) of a unit quaternion (Python/numpy helper for tests and tools)."""
     w, x, y, z = np.asarray(q_wxyz, dtype=float) / np.linalg.norm(q_wxyz)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ])
+    return np.array(quat_to_rotation.py_func(w, x, y, z)).reshape(3, 3)
 
 
 # --- kernels ----------------------------------------------------------------------
