@@ -24,6 +24,7 @@ import numpy as np
 from .config.controller import ARCHITECTURES, PARAMETRISATIONS, ControllerConfig
 from .config.vehicle import VehicleConfig
 from .core import layout as L
+from .core.constants import G
 from .core.step import inner_step, outer_step
 from .model import effectiveness as eff
 
@@ -48,14 +49,14 @@ REF_INERTIA_KG_M2 = (0.025, 0.025, 0.030)
 
 def _att_lambda_metric(W_M: np.ndarray, J: np.ndarray, hover_thrust_n: float) -> float:
     """``Σ_i |J⁻¹ W_M[:, i]|² s_h²``: the hover excitation of the attitude λ̂ law (its loop gain per Γ)."""
-    G = np.linalg.solve(J, W_M) * hover_thrust_n
-    return float((G ** 2).sum())
+    gains = np.linalg.solve(J, W_M) * hover_thrust_n
+    return float((gains ** 2).sum())
 
 
 def _ref_att_lambda_metric() -> float:
     r, k = 0.2, 0.02
     W = np.array([[r, -r, -r, r], [r, -r, r, -r], [k, k, -k, -k]])
-    return _att_lambda_metric(W, np.diag(REF_INERTIA_KG_M2), REF_MASS_KG * 9.80665 / 4.0)
+    return _att_lambda_metric(W, np.diag(REF_INERTIA_KG_M2), REF_MASS_KG * G / 4.0)
 
 
 #: Weight of the horizontal predictor error in the thrust-channel λ̂ law
@@ -63,6 +64,11 @@ def _ref_att_lambda_metric() -> float:
 LAMBDA_HORIZONTAL_WEIGHT = 0.0
 #: Leakage (1/s) of the vertical disturbance estimate θ̂_d,pos,D towards 0.
 VERTICAL_DISTURBANCE_LEAK_1_S = 0.5
+
+
+def _state_copy(i: int, n: int, doc: str) -> property:
+    """A read-only property: a copy of the controller state block ``S[i:i+n]``."""
+    return property(lambda self: self.S[i:i + n].copy(), doc=doc)
 
 
 class ControllerError(ValueError):
@@ -164,7 +170,7 @@ def _build_parameters(vehicle: VehicleConfig, config: ControllerConfig, architec
     # θ̂_d,att: bandwidth √Γ / J_ii  ->  Γ scaled by (J_ii / J_ref,ii)²
     put(L.P_G_D_ATT, np.asarray(a.gamma_theta_d, dtype=float)
         * (np.diag(J) / np.asarray(REF_INERTIA_KG_M2)) ** 2)
-    att_scale = _ref_att_lambda_metric() / _att_lambda_metric(W_M, J, vehicle.mass_kg * 9.80665 / 4.0)
+    att_scale = _ref_att_lambda_metric() / _att_lambda_metric(W_M, J, vehicle.mass_kg * G / 4.0)
     put(L.P_G_L_ATT, a.gamma_lambda * att_scale)
     put(L.P_G_AP_POS, p.gamma_theta_ap)
     # Γ_d,pos acts per unit mass²: θ̂_d/m (the disturbance acceleration) then
@@ -268,6 +274,12 @@ class Controller:
         self.S[:] = initial_state(self.P)
         self.S[L.S_ARMED] = armed
 
+    def start_in_hover(self, thrust_n) -> None:
+        """Take over a vehicle already flying: the last sent rotor thrusts and the motor-lag
+        model of the applied thrusts start at ``thrust_n`` (N, one value or one per rotor)."""
+        self.S[L.S_U:L.S_U + 4] = thrust_n
+        self.S[L.S_SLAG:L.S_SLAG + 4] = thrust_n
+
     def set_armed(self, armed: bool) -> None:
         self.S[L.S_ARMED] = 1.0 if armed else 0.0
 
@@ -286,10 +298,10 @@ class Controller:
     # -------------------------------------------------------------- the loops
     def set_reference(self, pos_ned, vel_ned=(0.0, 0.0, 0.0), acc_ned=(0.0, 0.0, 0.0), yaw_rad=0.0) -> None:
         r = self._ref
-        r[0:3] = pos_ned
-        r[3:6] = vel_ned
-        r[6:9] = acc_ned
-        r[9] = yaw_rad
+        r[L.REF_POS:L.REF_POS + 3] = pos_ned
+        r[L.REF_VEL:L.REF_VEL + 3] = vel_ned
+        r[L.REF_ACC:L.REF_ACC + 3] = acc_ned
+        r[L.REF_YAW] = yaw_rad
 
     def update_outer(self, t_s: float, pos_ned, vel_ned, q_wxyz) -> bool:
         """Position sample: position loop and position predictor. False if rejected."""
@@ -313,13 +325,21 @@ class Controller:
         return self.update_inner(t_s, q_wxyz, omega_frd)
 
     # ---------------------------------------------------------------- outputs
-    @property
-    def thrust_n(self) -> np.ndarray:
-        return self.S[L.S_U:L.S_U + 4].copy()
+    thrust_n = _state_copy(L.S_U, 4, "Rotor thrusts (N) sent by the last inner step (after desaturation), a copy.")
+    command = _state_copy(L.S_CMD, 4, "Normalised motor commands (0..1) of the last inner step, a copy.")
+    attitude_setpoint = _state_copy(L.S_QD, 4, "Desired attitude q_d [w, x, y, z] (FRD -> NED) of the last outer "
+                                               "step, a copy.")
+    rate_setpoint = _state_copy(L.S_WC, 3, "Body-rate command w_c (rad/s, FRD) of the last inner step, a copy.")
 
     @property
-    def command(self) -> np.ndarray:
-        return self.S[L.S_CMD:L.S_CMD + 4].copy()
+    def collective_thrust_n(self) -> float:
+        """Collective thrust request ``T_c`` (N) of the last inner step."""
+        return float(self.S[L.S_TC])
+
+    @property
+    def rotor_thrust_max_n(self) -> float:
+        """Per-rotor maximum thrust ``T_max`` (N) the controller allocates against."""
+        return float(self.P[L.P_TMAX])
 
     @property
     def saturated(self) -> bool:

@@ -16,10 +16,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from pmrac_mav.config.sensors import SensorsConfig
+from pmrac_mav.core.constants import G
 from pmrac_mav.jit import kernel
 
 from .dynamics import (
-    CRASH_REASONS, P_GROUND_Z, STATE_SIZE, W_IMPACT, W_IMPACT_MAX, W_RESTING, X_MOTOR, X_POS, X_Q,
+    CRASH_REASONS, PL_GROUND_Z, STATE_SIZE, W_IMPACT, W_IMPACT_MAX, W_RESTING, X_MOTOR, X_POS, X_Q,
     crash_check, make_state, new_work, plant_params, quat_from_yaw, rk4_step,
     specific_force_frd,
 )
@@ -179,7 +180,7 @@ class Plant:
         tsum = float(np.dot(self.lam, self.x[X_MOTOR:X_MOTOR + 4]))
         q = self.x[X_Q:X_Q + 4]
         r22 = 1.0 - 2.0 * (q[1] ** 2 + q[2] ** 2)
-        return 9.80665 - tsum * r22 / self.vehicle.mass_kg + self.force_ext_ned[2] / self.vehicle.mass_kg
+        return G - tsum * r22 / self.vehicle.mass_kg + self.force_ext_ned[2] / self.vehicle.mass_kg
 
     # --- time and stepping -----------------------------------------------------------
     @property
@@ -314,7 +315,7 @@ class Plant:
                 raise ValueError(f"inertia must be > 0 kg m^2, got {j.tolist()}")
             changes["inertia_kg_m2"] = tuple(float(v) for v in j)
         self.vehicle = self.vehicle.with_changes(**changes)
-        self.prm[:] = plant_params(self.vehicle, self.prm[P_GROUND_Z])
+        self.prm[:] = plant_params(self.vehicle, self.prm[PL_GROUND_Z])
 
     # --- crash -----------------------------------------------------------------------
     def check_crash(self, pos_ref_ned=None, *, max_tilt_rad: float = DEFAULT_MAX_TILT_RAD,

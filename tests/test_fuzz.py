@@ -17,7 +17,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import signal
 import socket
 import subprocess
 import sys
@@ -29,7 +28,7 @@ import pytest
 
 from pmrac_mav.link.transport import free_udp_port, mavlink as M
 
-from conftest import ROOT
+from conftest import ROOT, stop_process
 
 PER_PROCESS = 20_000
 ATTACK_S = 12.0
@@ -57,15 +56,9 @@ class Proc:
         return self.p.poll() is None
 
     def stop(self) -> int:
-        if self.p.poll() is None:
-            os.kill(self.p.pid, signal.SIGTERM)
-            try:
-                self.p.wait(30)
-            except subprocess.TimeoutExpired:
-                os.kill(self.p.pid, signal.SIGKILL)
-                self.p.wait(30)
+        code = stop_process(self.p)
         self._fh.close()
-        return self.p.returncode
+        return code
 
     def text(self) -> str:
         return self.out.read_text() if self.out.is_file() else ""
@@ -278,7 +271,7 @@ def fly_under_attack(tmp_path: Path, signing: bool) -> dict:
     attacked = [r for r in rows if t_attack0 <= float(r["t_s"]) <= t_attack1]
     dev = max(float(np.linalg.norm(position(r) - HOVER_NED)) for r in attacked)
     crows = read_rows(comp_log)
-    cmds = np.array([[float(r[f"cmd_{i}"]) for i in range(1, 5)] for r in crows])
+    cmds = np.array([[float(r[f"motor_cmd_{i}"]) for i in range(1, 5)] for r in crows])
     result = {
         "signing": signing, "alive_after_attack": alive, "exit_codes": codes, "sent": attacker.sent,
         "kinds": attacker.kinds, "captured_for_replay": len(attacker.captured), "attack_wall_s": attack_wall_s,

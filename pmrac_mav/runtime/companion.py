@@ -89,6 +89,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..config.scenario import HoverReference, InitialConfig
+from ..core.mathk import euler as _euler
 from ..core.mathk import quat_to_euler
 from ..link.autopilot import (
     AckResult, ActuatorStatus, AttitudeSample, AutopilotLink, Command, CommandAck, CommandKind, EstimateValues,
@@ -219,17 +220,9 @@ def rates_thrust(ctrl) -> tuple[tuple, float]:
     """(body-rate command w_c in rad/s, collective thrust 0..1) of the controller's last inner step, for
     ``--output rates-mavlink``. The thrust is PX4's normalised collective: thrust relative to the
     maximum, T_c / (4 T_max) (PX4's THR_MDL_FAC model turns relative thrust into the motor signal)."""
-    from ..core import layout as L
-
-    S, P = ctrl.S, ctrl.P
-    w = (float(S[L.S_WC]), float(S[L.S_WC + 1]), float(S[L.S_WC + 2]))
-    thrust = min(max(float(S[L.S_TC]) / (4.0 * float(P[L.P_TMAX])), 0.0), 1.0)
+    w = tuple(float(v) for v in ctrl.rate_setpoint)
+    thrust = min(max(ctrl.collective_thrust_n / (4.0 * ctrl.rotor_thrust_max_n), 0.0), 1.0)
     return w, thrust
-
-
-def _euler(q) -> tuple[float, float, float]:
-    """(roll, pitch, yaw) in rad of q = [w, x, y, z] (the project's one conversion)."""
-    return quat_to_euler(float(q[0]), float(q[1]), float(q[2]), float(q[3]))
 
 
 class _Warnings:
@@ -769,7 +762,7 @@ class CompanionCore:
         for i in range(4):
             row[f"thrust_cmd_{i + 1}"] = thrust[i]
             row[f"lambda_hat_{i + 1}"] = est.lambda_hat[i]
-            row[f"cmd_{i + 1}"] = self._cmd_sent[i]
+            row[f"motor_cmd_{i + 1}"] = self._cmd_sent[i]
         for i, a in enumerate("ned"):
             row[f"theta_d_pos_{a}"] = est.theta_d_pos_n[i]
             row[f"e_pos_{a}"] = est.e_pos_m_s[i]
@@ -778,7 +771,7 @@ class CompanionCore:
             row[f"e_att_{a}"] = est.e_att_rad_s[i]
             row[f"omega_{a}"] = self._w[i]
         for i, a in enumerate("wxyz"):
-            row[f"q_{a}"] = self._q[i]
+            row[f"q{a}"] = self._q[i]
         row["saturated"] = float(self.ctrl.saturated) if hasattr(self.ctrl, "saturated") else math.nan
         self.log.write(row)
 

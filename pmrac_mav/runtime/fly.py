@@ -65,6 +65,31 @@ class FlightResult:
     sitl_stats: dict = field(default_factory=dict)
 
 
+def output_dir(log_dir, prefix: str) -> tuple[tempfile.TemporaryDirectory | None, Path]:
+    """Where a flight writes its logs: ``log_dir`` (created), or a temporary directory named
+    ``prefix...`` when None (returned too, so the caller can clean it up)."""
+    if log_dir is None:
+        tmp = tempfile.TemporaryDirectory(prefix=prefix)
+        return tmp, Path(tmp.name)
+    out = Path(log_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    return None, out
+
+
+def stop_child(p: subprocess.Popen, sig=signal.SIGINT, wait_s: float = STOP_WAIT_S) -> None:
+    """End a child process we started, by its PID: ``sig`` first, SIGKILL if it does not exit
+    within ``wait_s``; a process already gone is fine."""
+    if p.poll() is None:
+        try:
+            os.kill(p.pid, sig)
+            p.wait(wait_s)
+        except subprocess.TimeoutExpired:
+            os.kill(p.pid, signal.SIGKILL)
+            p.wait(wait_s)
+        except ProcessLookupError:
+            pass
+
+
 class _Child:
     """One child process, output to a file, ended by PID."""
 
@@ -85,15 +110,7 @@ class _Child:
 
     def stop(self, sig=signal.SIGINT, wait_s: float = STOP_WAIT_S) -> int:
         """End the process: ``sig`` first, SIGKILL if it does not exit within ``wait_s``."""
-        if self.p.poll() is None:
-            try:
-                os.kill(self.p.pid, sig)
-                self.p.wait(wait_s)
-            except subprocess.TimeoutExpired:
-                os.kill(self.p.pid, signal.SIGKILL)
-                self.p.wait(wait_s)
-            except ProcessLookupError:
-                pass
+        stop_child(self.p, sig, wait_s)
         self._fh.close()
         return self.p.wait()
 
@@ -142,13 +159,7 @@ def fly(scenario_path: str | Path, *, controller: str = DEFAULT_CONTROLLER, lock
     scen_s, flight_s = flight_span(sc, duration_s)
     if gcs_url:
         parse_url(gcs_url)
-    tmp = None
-    if log_dir is None:
-        tmp = tempfile.TemporaryDirectory(prefix="pmrac-fly-")
-        out = Path(tmp.name)
-    else:
-        out = Path(log_dir)
-        out.mkdir(parents=True, exist_ok=True)
+    tmp, out = output_dir(log_dir, "pmrac-fly-")
     truth, comp_log = out / "truth.csv", out / "companion.csv"
     sitl_stats, comp_stats = out / "sitl_stats.json", out / "companion_stats.json"
     for f in (truth, comp_log, sitl_stats, comp_stats):
@@ -320,30 +331,39 @@ def truth_on_scenario_time(truth: dict, t_end_s: float) -> tuple[np.ndarray, np.
     return s[m], pos
 
 
+def tracking_summary(sc, truth: dict, t: np.ndarray, pos: np.ndarray, scen_s: float) -> dict:
+    """Tracking metrics of a flown scenario from its truth log on scenario time (``t``, ``pos`` of
+    :func:`truth_on_scenario_time`, not empty): the keys of INTERFACES §5 that ``pmrac-mav sim``
+    reports (peak/RMS error, post-event peak, settling time) and the final true efficiencies."""
+    from ..sim.metrics import SETTLE_BAND_M, settle_time
+
+    err = pos - scenario_reference(sc).sample(t)[:, 0:3]
+    norm = np.linalg.norm(err, axis=1)
+    times = sorted({e.t_s for e in sc.events})
+    first, last = (times[0], times[-1]) if times else (None, None)
+    m = np.isfinite(truth["scenario_t_s"]) & (truth["scenario_t_s"] <= scen_s + 1e-6)
+    return {
+        "pos_err_peak_m": float(norm.max()),
+        "pos_err_rms_m": float(np.sqrt(np.mean(norm ** 2))),
+        "pos_err_peak_ned_m": np.abs(err).max(axis=0).tolist(),
+        "post_event_peak_m": (float(norm[t >= first].max()) if first is not None and np.any(t >= first)
+                              else None),
+        "settle_s": settle_time(t, norm, last if last is not None else 0.0, SETTLE_BAND_M),
+        "lambda_true_final": [float(truth[f"lambda_true_{i}"][m][-1]) for i in range(1, 5)],
+    }
+
+
 def summarise(sc, truth_path: Path, scen_s: float, cst: dict, sst: dict, *, controller: str,
               lockstep: bool) -> dict:
     """The ``fly`` summary: metrics on scenario time from the truth log, plus process figures."""
-    from ..sim.metrics import SETTLE_BAND_M, settle_time
-
     truth = read_truth(truth_path) if Path(truth_path).is_file() else {}
     t, pos = truth_on_scenario_time(truth, scen_s)
     out: dict = {"scenario": sc.name, "controller": controller, "clock": "lockstep" if lockstep else "real time",
                  "output": cst.get("output"), "layers": cst.get("layers"),
                  "duration_s": float(t[-1]) if t.size else 0.0}
     if t.size:
-        traj = scenario_reference(sc)
-        ref = traj.sample(t)[:, 0:3]
-        err = pos - ref
-        norm = np.linalg.norm(err, axis=1)
-        times = sorted({e.t_s for e in sc.events})
-        first, last = (times[0], times[-1]) if times else (None, None)
-        out.update(pos_err_peak_m=float(norm.max()), pos_err_rms_m=float(np.sqrt(np.mean(norm ** 2))),
-                   pos_err_peak_ned_m=np.abs(err).max(axis=0).tolist(),
-                   post_event_peak_m=(float(norm[t >= first].max()) if first is not None and np.any(t >= first)
-                                      else None),
-                   settle_s=settle_time(t, norm, last if last is not None else 0.0, SETTLE_BAND_M))
+        out.update(tracking_summary(sc, truth, t, pos, scen_s))
         m = np.isfinite(truth["scenario_t_s"]) & (truth["scenario_t_s"] <= scen_s + 1e-6)
-        out["lambda_true_final"] = [float(truth[f"lambda_true_{i}"][m][-1]) for i in range(1, 5)]
         modes = truth["mode"][m]
         out["crashed"] = bool(sst.get("crashed", False))
         out["left_offboard"] = bool(np.any(modes[np.isfinite(truth["scenario_t_s"][m])] != "OFFBOARD"))
