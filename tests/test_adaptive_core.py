@@ -214,6 +214,23 @@ def test_non_finite_input_is_rejected_and_counted(vehicle):
     assert ctrl.estimates().rejected_inputs == 2
 
 
+def test_zero_or_garbage_quaternion_is_rejected_and_counted(vehicle):
+    ctrl = Controller(vehicle, architecture="hierarchical")
+    ctrl.set_reference([0, 0, -2])
+    ctrl.update_outer(0.0, [0, 0, -2], [0, 0, 0], [1, 0, 0, 0])
+    before, _ = ctrl.update_inner(0.0, [1, 0, 0, 0], [0, 0, 0])
+    assert not ctrl.update_outer(0.01, [0, 0, -2], [0, 0, 0], [0, 0, 0, 0])
+    zero, _ = ctrl.update_inner(0.002, [0, 0, 0, 0], [0, 0, 0])
+    big, _ = ctrl.update_inner(0.004, [2, 0, 0, 0], [0, 0, 0])
+    np.testing.assert_array_equal(before, zero)
+    np.testing.assert_array_equal(before, big)
+    assert ctrl.estimates().rejected_inputs == 3
+    # float32 rounding of a unit quaternion (as MAVLink carries it) is an attitude, not garbage
+    q32 = np.array([0.70710677, 0.0, 0.0, 0.70710677], dtype=np.float32).astype(float)
+    assert ctrl.update_outer(0.02, [0, 0, -2], [0, 0, 0], q32)
+    assert ctrl.estimates().rejected_inputs == 3
+
+
 def test_adaptation_frozen_on_ground_and_disarmed(vehicle):
     ctrl = Controller(vehicle, architecture="hierarchical")
     ctrl.set_reference([0, 0, -2])

@@ -31,6 +31,17 @@ def _finite(a, b, c, d, e, f, g):
             and math.isfinite(e) and math.isfinite(f) and math.isfinite(g))
 
 
+QUAT_NORM_TOL = 0.1
+"""A measured attitude quaternion whose norm is off 1 by more than this is rejected (a zero or
+garbage quaternion is no attitude; the companion's sample gate uses the same bound)."""
+
+
+@kernel
+def _unit_quat(q):
+    n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    return abs(n - 1.0) <= QUAT_NORM_TOL
+
+
 @kernel
 def _dt(S, i_t, P, t):
     prev = S[i_t]
@@ -75,7 +86,7 @@ def outer_step(S, P, t, pos, vel, q, ref):
     """
     if not (_finite(t, pos[0], pos[1], pos[2], vel[0], vel[1], vel[2])
             and _finite(q[0], q[1], q[2], q[3], ref[0], ref[1], ref[2])
-            and _finite(ref[3], ref[4], ref[5], ref[6], ref[7], ref[8], ref[9])):
+            and _finite(ref[3], ref[4], ref[5], ref[6], ref[7], ref[8], ref[9]) and _unit_quat(q)):
         S[S_REJECTED] += 1.0
         return -1
     for i in range(10):
@@ -125,7 +136,8 @@ def inner_step(S, P, t, q, omega, mix):
     commands in ``S[S_CMD]``.  Returns 1 if a rotor is on a limit, 0 if not,
     -1 if the input was rejected.
     """
-    if not (_finite(t, q[0], q[1], q[2], q[3], omega[0], omega[1]) and math.isfinite(omega[2])):
+    if not (_finite(t, q[0], q[1], q[2], q[3], omega[0], omega[1]) and math.isfinite(omega[2])
+            and _unit_quat(q)):
         S[S_REJECTED] += 1.0
         return -1
     dt = _dt(S, S_T_INNER, P, t)

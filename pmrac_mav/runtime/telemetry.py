@@ -21,6 +21,8 @@ from __future__ import annotations
 import math
 from typing import Callable
 
+from ..core.step import QUAT_NORM_TOL
+
 CLOCK_JUMP_S = 1.0
 """A sample this far behind the last accepted one is not a reordering: an outlier or a clock reset."""
 
@@ -72,7 +74,7 @@ class SampleGate:
             return self._reject("rejected_nonfinite")
         n = math.sqrt(q1 * q1 + q2 * q2 + q3 * q3 + q4 * q4)
         lim = self.cfg.max_rate_rad_s
-        if abs(n - 1.0) > 0.1 or abs(w1) > lim or abs(w2) > lim or abs(w3) > lim:
+        if abs(n - 1.0) > QUAT_NORM_TOL or abs(w1) > lim or abs(w2) > lim or abs(w3) > lim:
             return self._reject("rejected_range")
         verdict = self._clock(t, self.t_att, self._att, "att", wall)
         if verdict in (NEW, RESET):
