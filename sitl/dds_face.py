@@ -51,7 +51,6 @@ from pmrac_mav.link.dds.participant import Participant
 from pmrac_mav.link.transport import PX4_MODE_OFFBOARD, mavlink, px4_mode
 
 from .clock import LockstepClock, RealTimeClock
-from .commander import as_int
 from .core import SitlOptions, VehicleCore
 
 M = mavlink
@@ -69,7 +68,6 @@ _NAV_STATE = {(1, 0): 0, (2, 0): 1, (3, 0): 2, (4, 4): 3, (4, 3): 4, (4, 5): 5, 
               (7, 0): 15, (4, 2): 17, (4, 6): 18, (4, 1): 4, (4, 8): 19, (4, 9): 20}
 CMD_NAV_LAND, CMD_NAV_TAKEOFF, CMD_DO_SET_MODE, CMD_TERMINATE = 21, 22, 176, 185
 CMD_ARM_DISARM, CMD_INJECT_FAILURE = 400, 420
-FAILURE_UNIT_SYSTEM_MOTOR, FAILURE_TYPE_OK, FAILURE_TYPE_OFF = 101, 0, 1
 
 
 def nav_state(custom_mode: int) -> int:
@@ -351,7 +349,7 @@ class DdsVehicle:
         elif cmd == CMD_TERMINATE:
             result = c.terminate(p[0])
         elif cmd == CMD_INJECT_FAILURE:
-            result = self._inject_failure(p)
+            result = self.core.inject_failure_command(p[0], p[1], p[2])
         else:
             result = M.MAV_RESULT_UNSUPPORTED
         if result != M.MAV_RESULT_ACCEPTED:
@@ -360,20 +358,6 @@ class DdsVehicle:
             timestamp=self._t_us(), command=cmd, result=int(result), target_system=int(s.source_system),
             target_component=int(s.source_component), from_external=False))
         self._publish_status()
-
-    def _inject_failure(self, p) -> int:
-        if not self.core.params["SYS_FAILURE_EN"]:
-            self.core.status(M.MAV_SEVERITY_WARNING, "failure injection disabled (SYS_FAILURE_EN = 0)")
-            return M.MAV_RESULT_DENIED
-        unit, ftype, instance = as_int(p[0], 0, 255), as_int(p[1], 0, 255), as_int(p[2], 0, 255)
-        if unit is None or ftype is None or instance is None:
-            return M.MAV_RESULT_DENIED
-        if unit != FAILURE_UNIT_SYSTEM_MOTOR or ftype not in (FAILURE_TYPE_OK, FAILURE_TYPE_OFF):
-            return M.MAV_RESULT_UNSUPPORTED
-        if instance > 4:
-            return M.MAV_RESULT_DENIED
-        self.core.inject_motor_failure(instance, ftype == FAILURE_TYPE_OFF)
-        return M.MAV_RESULT_ACCEPTED
 
     # ------------------------------------------------------------------ views
     @property
