@@ -31,7 +31,7 @@ import os
 from importlib import resources
 from pathlib import Path
 
-KINDS = ("vehicles", "controllers", "scenarios")
+KINDS = ("vehicles", "controllers", "scenarios", "campaigns")
 DEFAULT_VEHICLE = "px4_sih_quadx"
 ENV_CONFIG = "PMRAC_MAV_CONFIG"
 

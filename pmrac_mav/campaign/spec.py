@@ -470,8 +470,10 @@ def spec_from_dict(data: dict, *, file: str | Path | None = None, base_dir: str 
 
 
 def load_spec(path: str | Path) -> CampaignSpec:
-    """Load and validate a campaign spec; every problem is a :class:`ConfigError`."""
-    path = Path(path)
+    """Load and validate a campaign spec (a path or a bundled name); every problem is a :class:`ConfigError`."""
+    from ..resources import find
+
+    path = find("campaigns", path)
     data = load_toml(path)
     return spec_from_dict(data, file=path, base_dir=path.parent, text=path.read_text(encoding="utf-8"))
 
