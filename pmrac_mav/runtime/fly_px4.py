@@ -137,19 +137,6 @@ def _pick_instance(say) -> int:
         raise Px4FlyError(str(exc)) from None
 
 
-def _agent_port_free(port: int) -> bool:
-    import socket
-
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    try:
-        s.bind(("127.0.0.1", port))
-        return True
-    except OSError:
-        return False
-    finally:
-        s.close()
-
-
 def dds_gains_config(base_path: Path | None, out: Path) -> Path:
     """A controller config file: ``base_path`` (default: the built-in defaults file) with
     :data:`DDS_ATTITUDE_GAINS`."""

@@ -54,19 +54,9 @@ def find_px4(px4_dir: str | os.PathLike | None = None) -> Path:
                    f"build/px4_sitl_default (build PX4 SITL first: make px4_sitl_default)")
 
 
-def _udp_free(port: int) -> bool:
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    try:
-        s.bind(("127.0.0.1", port))
-        return True
-    except OSError:
-        return False
-    finally:
-        s.close()
-
-
-def _tcp_free(port: int) -> bool:
-    s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+def port_free(port: int, kind: int = socket.SOCK_DGRAM) -> bool:
+    """Whether ``port`` on 127.0.0.1 can be bound (``kind``: socket.SOCK_DGRAM for UDP, SOCK_STREAM for TCP)."""
+    s = socket.socket(socket.AF_INET, kind)
     try:
         s.bind(("127.0.0.1", port))
         return True
@@ -81,8 +71,8 @@ def free_instance(first: int = 5, last: int = 9) -> int:
     for n in range(first, last + 1):
         if Path(f"/tmp/px4-sock-{n}").exists():
             continue
-        if (_tcp_free(SIM_PORT_BASE + n) and _udp_free(OFFBOARD_REMOTE_BASE + n)
-                and _udp_free(OFFBOARD_LOCAL_BASE + n) and _udp_free(GCS_LOCAL_BASE + n)):
+        if (port_free(SIM_PORT_BASE + n, socket.SOCK_STREAM) and port_free(OFFBOARD_REMOTE_BASE + n)
+                and port_free(OFFBOARD_LOCAL_BASE + n) and port_free(GCS_LOCAL_BASE + n)):
             return n
     raise HilError(f"no free PX4 instance in {first}..{last} (ports 4560+N, 14540+N, 14580+N, 18570+N "
                    f"or /tmp/px4-sock-N in use)")
