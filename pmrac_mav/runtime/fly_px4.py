@@ -58,7 +58,6 @@ import signal
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 
@@ -170,9 +169,10 @@ def fly_px4_companion(scenario_path, *, output: str, controller: str = "hierarch
     from sitl.dds_px4 import Px4NotAvailable, agent_binary
     from sitl.px4_hil.airframe import px4_env
     from sitl.px4_hil.defaults import DEFAULT_INJECT_URL
+    from sitl.px4_hil.flight import simulator_thread
     from sitl.px4_hil.px4 import Px4Process, find_px4
     from sitl.px4_hil.sensors import HilNoise
-    from sitl.px4_hil.simulator import HilError, HilOptions, from_scenario
+    from sitl.px4_hil.simulator import HilOptions, from_scenario
 
     say = say or (lambda text: None)
     if output not in OUTPUTS_PX4:
@@ -229,16 +229,7 @@ def fly_px4_companion(scenario_path, *, output: str, controller: str = "hierarch
     px4 = Px4Process(build, instance=instance, env=px4_vars, log_path=str(out / "px4.log"),
                      workdir=str(out / "px4") if tmp is None else None)
     errors: list = []
-
-    def serve():
-        try:
-            sim.run()
-        except HilError as exc:
-            errors.append(exc)
-        except Exception as exc:  # noqa: BLE001 - one line for the caller
-            errors.append(HilError(f"simulator failed: {type(exc).__name__}: {exc}"))
-
-    thread = threading.Thread(target=serve, name="px4-hil", daemon=True)
+    thread = simulator_thread(sim, errors)
     agent_proc = comp = None
     summary: dict = {}
     cst: dict = {}

@@ -39,6 +39,21 @@ def _hover_alt(scenario) -> float:
     return 2.5
 
 
+def simulator_thread(sim, errors: list) -> threading.Thread:
+    """A daemon thread (not started) running ``sim.run()``; a failure is appended to ``errors``
+    as one :class:`HilError` (for the caller to report as one line)."""
+
+    def serve():
+        try:
+            sim.run()
+        except HilError as exc:
+            errors.append(exc)
+        except Exception as exc:  # noqa: BLE001 - reported as one line by the caller
+            errors.append(HilError(f"simulator failed: {type(exc).__name__}: {exc}"))
+
+    return threading.Thread(target=serve, name="px4-hil", daemon=True)
+
+
 def fly_px4(scenario, *, vehicle=None, px4_dir=None, speed: float | None = None, hover_s: float | None = None,
             settle_s: float = DEFAULT_SETTLE_S, noise=None, seed: int | None = None, log_path: str | None = None,
             px4_log_path: str | None = None, px4_workdir: str | None = None, inject_url: str | None = None,
@@ -60,16 +75,7 @@ def fly_px4(scenario, *, vehicle=None, px4_dir=None, speed: float | None = None,
     env["PX4_PARAM_MIS_TAKEOFF_ALT"] = f"{alt:g}"
     px4 = Px4Process(build, instance=instance, env=env, log_path=px4_log_path, workdir=px4_workdir)
     errors: list = []
-
-    def serve():
-        try:
-            sim.run()
-        except HilError as exc:
-            errors.append(exc)
-        except Exception as exc:  # noqa: BLE001 - reported as one line by the caller
-            errors.append(HilError(f"simulator failed: {type(exc).__name__}: {exc}"))
-
-    thread = threading.Thread(target=serve, name="px4-hil", daemon=True)
+    thread = simulator_thread(sim, errors)
     link = None
     result: dict = {"scenario": scenario.name, "px4_build": str(build), "px4_instance": instance,
                     "takeoff_alt_m": alt}
