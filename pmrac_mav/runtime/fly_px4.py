@@ -57,11 +57,12 @@ import re
 import signal
 import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
+
+from .fly import output_dir, stop_child, tracking_summary
 
 OUTPUTS_PX4 = ("actuators-dds", "rates-mavlink")
 INSTANCES = (8, 9)
@@ -105,15 +106,7 @@ class _Proc:
         return self.p.poll() is None
 
     def stop(self, sig=signal.SIGTERM, wait_s: float = STOP_WAIT_S) -> int | None:
-        if self.p.poll() is None:
-            try:
-                os.kill(self.p.pid, sig)
-                self.p.wait(wait_s)
-            except subprocess.TimeoutExpired:
-                os.kill(self.p.pid, signal.SIGKILL)
-                self.p.wait(wait_s)
-            except ProcessLookupError:
-                pass
+        stop_child(self.p, sig, wait_s)
         if not self._fh.closed:
             self._fh.close()
         return self.p.poll()
@@ -197,13 +190,7 @@ def fly_px4_companion(scenario_path, *, output: str, controller: str = "hierarch
             import cyclonedds  # noqa: F401
         except ImportError:
             raise ValueError("actuators-dds needs the dds extra: pip install 'pmrac-mav[dds]'") from None
-    tmp = None
-    if log_dir is None:
-        tmp = tempfile.TemporaryDirectory(prefix="pmrac-fly-px4-")
-        out = Path(tmp.name)
-    else:
-        out = Path(log_dir)
-        out.mkdir(parents=True, exist_ok=True)
+    tmp, out = output_dir(log_dir, "pmrac-fly-px4-")
     truth, comp_log, comp_stats = out / "truth.csv", out / "companion.csv", out / "companion_stats.json"
     for f in (truth, comp_log, comp_stats):
         if f.exists():
@@ -387,7 +374,6 @@ def lambda_errors_after_faults(events, series: dict, scen_s: float, settle_s: fl
 def summarise_px4(sc, truth_path: Path, comp_log: Path, scen_s: float, climb_s: float, cst: dict, simsum: dict,
                   *, controller: str) -> dict:
     """The ``fly`` summary keys for this path (truth vs the scenario reference on scenario time)."""
-    from ..sim.metrics import SETTLE_BAND_M, settle_time
     from .fly import read_truth, scenario_reference, truth_on_scenario_time
 
     truth = read_truth(truth_path) if Path(truth_path).is_file() else {}
@@ -397,16 +383,9 @@ def summarise_px4(sc, truth_path: Path, comp_log: Path, scen_s: float, climb_s: 
                  "output": cst.get("output"), "layers": cst.get("layers"),
                  "duration_s": float(t[-1]) if t.size else 0.0}
     if t.size:
-        ref = scenario_reference(sc).sample(t)[:, 0:3]
-        err = pos - ref
-        norm = np.linalg.norm(err, axis=1)
-        times = sorted({e.t_s for e in sc.events})
-        first, last = (times[0], times[-1]) if times else (None, None)
-        out.update(pos_err_peak_m=float(norm.max()), pos_err_rms_m=float(np.sqrt(np.mean(norm ** 2))),
-                   pos_err_peak_ned_m=np.abs(err).max(axis=0).tolist(),
-                   post_event_peak_m=(float(norm[t >= first].max()) if first is not None and np.any(t >= first)
-                                      else None),
-                   settle_s=settle_time(t, norm, last if last is not None else 0.0, SETTLE_BAND_M))
+        out.update(tracking_summary(sc, truth, t, pos, scen_s))
+        err = pos - scenario_reference(sc).sample(t)[:, 0:3]
+        first = min((e.t_s for e in sc.events), default=None)
         # EKF2's local frame sits a few cm off the truth (its origin is a noisy GPS fix, its height the
         # barometer's): the same peak with the mean error of the hover before the first event removed
         pre = t < first if first is not None else np.zeros(t.shape, bool)
@@ -414,8 +393,6 @@ def summarise_px4(sc, truth_path: Path, comp_log: Path, scen_s: float, climb_s: 
             bias = err[pre].mean(axis=0)
             out["pre_event_bias_ned_m"] = [round(float(v), 4) for v in bias]
             out["post_event_peak_debiased_m"] = float(np.linalg.norm(err[~pre] - bias, axis=1).max())
-        m = np.isfinite(truth["scenario_t_s"]) & (truth["scenario_t_s"] <= scen_s + 1e-6)
-        out["lambda_true_final"] = [float(truth[f"lambda_true_{i}"][m][-1]) for i in range(1, 5)]
     out["crashed"] = bool(simsum.get("crashed"))
     out["crash_reason"] = simsum.get("crash_reason")
     series = _companion_series(comp_log, cst.get("t0_s"), climb_s)
