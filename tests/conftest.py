@@ -63,16 +63,27 @@ def stop_process(p, timeout_s: float = 30.0):
     return p.returncode
 
 
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    return f'"{v}"' if isinstance(v, str) else repr(v)
+
+
 def hover_scenario_toml(vehicle, duration_s: float, *, head: str = "", tail: str = "",
-                        takeoff_s: float | None = None) -> str:
-    """Scenario text: start on the ground at the origin and hover 2 m up. ``head``: more top-level
-    keys; ``tail``: more tables (``[sensors]``, ``[[events]]``, ...)."""
-    reference = ['kind = "hover"', "position_ned_m = [0.0, 0.0, -2.0]"]
+                        takeoff_s: float | None = None, altitude_m: float = 2.0, airborne: bool = False,
+                        events=()) -> str:
+    """Scenario text: start on the ground at the origin (``airborne``: hovering there already) and
+    hover ``altitude_m`` up. ``head``: more top-level keys; ``tail``: more tables (``[sensors]``,
+    ``[[events]]``, ...); ``events``: dicts, each an ``[[events]]`` table after ``tail``."""
+    alt = f"[0.0, 0.0, {-float(altitude_m)}]"
+    reference = ['kind = "hover"', f"position_ned_m = {alt}"]
     if takeoff_s is not None:
         reference.append(f"takeoff_s = {takeoff_s}")
+    initial = [f"position_ned_m = {alt if airborne else '[0.0, 0.0, 0.0]'}",
+               f"on_ground = {'false' if airborne else 'true'}"]
+    tables = [line for ev in events for line in ["[[events]]", *(f"{k} = {_toml_value(v)}" for k, v in ev.items())]]
     parts = [head.strip(), f"duration_s = {duration_s}", f'vehicle = "{Path(vehicle).as_posix()}"',
-             "[initial]", "position_ned_m = [0.0, 0.0, 0.0]", "on_ground = true", "[reference]", *reference,
-             tail.strip()]
+             "[initial]", *initial, "[reference]", *reference, tail.strip(), *tables]
     return "\n".join(p for p in parts if p) + "\n"
 
 

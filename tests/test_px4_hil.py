@@ -15,6 +15,8 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as M
 
+from conftest import hover_scenario_toml
+
 from pmrac_mav.cli import main
 from pmrac_mav.config.scenario import load_scenario
 from pmrac_mav.config.vehicle import load_vehicle
@@ -215,23 +217,9 @@ class FakePx4:
 
 def _scenario_file(tmp_path) -> Path:
     f = tmp_path / "hil.toml"
-    f.write_text(f"""
-name = "hil_fake"
-duration_s = 10.0
-seed = 3
-vehicle = "{(DATA / 'vehicles' / 'px4_sih_quadx.toml').as_posix()}"
-[initial]
-position_ned_m = [0.0, 0.0, 0.0]
-on_ground = true
-[reference]
-kind = "hover"
-position_ned_m = [0.0, 0.0, -1.0]
-[[events]]
-t_s = 1.0
-type = "wind"
-speed_m_s = 2.0
-from_deg = 270.0
-""")
+    f.write_text(hover_scenario_toml(DATA / "vehicles" / "px4_sih_quadx.toml", 10.0, head='name = "hil_fake"\nseed = 3',
+                                     altitude_m=1.0,
+                                     events=[dict(t_s=1.0, type="wind", speed_m_s=2.0, from_deg=270.0)]))
     return f
 
 

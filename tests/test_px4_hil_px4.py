@@ -15,6 +15,8 @@ from pathlib import Path
 
 import pytest
 
+from conftest import hover_scenario_toml
+
 from pmrac_mav.config.scenario import load_scenario
 
 pytestmark = [
@@ -79,28 +81,10 @@ def test_px4_flies_thesis_rotor3_wind_on_the_plant():
 def _short_fault_scenario(tmp_path: Path) -> Path:
     """thesis_rotor3_wind compressed: hover at 2 m, 3 m/s east wind at 2 s, rotor 3 -> 0.8 at 6 s, 16 s."""
     f = tmp_path / "px4_rotor3_wind_short.toml"
-    f.write_text(f"""
-name = "px4_rotor3_wind_short"
-duration_s = 16.0
-seed = 13
-vehicle = "{(SCEN.parent / 'vehicles' / 'px4_sih_quadx.toml').as_posix()}"
-[initial]
-position_ned_m = [0.0, 0.0, -2.0]
-on_ground = false
-[reference]
-kind = "hover"
-position_ned_m = [0.0, 0.0, -2.0]
-[[events]]
-t_s = 2.0
-type = "wind"
-speed_m_s = 3.0
-from_deg = 270.0
-[[events]]
-t_s = 6.0
-type = "rotor"
-motor = 3
-efficiency = 0.8
-""")
+    f.write_text(hover_scenario_toml(SCEN.parent / "vehicles" / "px4_sih_quadx.toml", 16.0,
+                                     head='name = "px4_rotor3_wind_short"\nseed = 13', airborne=True,
+                                     events=[dict(t_s=2.0, type="wind", speed_m_s=3.0, from_deg=270.0),
+                                             dict(t_s=6.0, type="rotor", motor=3, efficiency=0.8)]))
     return f
 
 
