@@ -372,20 +372,28 @@ def summarise(sc, truth_path: Path, scen_s: float, cst: dict, sst: dict, *, cont
     # rates-mavlink: PX4 allocates, the effectiveness is not estimated (λ̂ stays at its initial 1)
     out["lambda_hat_final"] = est.get("lambda_hat") if adaptive and cst.get("output") != "rates-mavlink" else None
     out["theta_d_pos_hat_final_n"] = est.get("theta_d_pos_n") if adaptive else None
-    out["realtime_factor"] = cst.get("flight_realtime_factor") or cst.get("realtime_factor")
+    out.update(process_figures(cst, sst))
+    return out
+
+
+def process_figures(cst: dict, sst: dict) -> dict:
+    """The ``fly`` summary's process figures from the companion's (``cst``) and the SITL's (``sst``,
+    empty when there is none) stats: real-time factor, latency, setpoints, flight time, memory."""
     clat = cst.get("latency_ms") or {}
     slat = sst.get("latency_ms") or {}
-    out["latency_p50_us"] = clat["p50"] * 1e3 if "p50" in clat else None
-    out["latency_p99_us"] = clat["p99"] * 1e3 if "p99" in clat else None
-    out["latency_sitl_p50_us"] = slat["p50"] * 1e3 if "p50" in slat else None
-    out["latency_sitl_p99_us"] = slat["p99"] * 1e3 if "p99" in slat else None
-    out["setpoints"] = (cst.get("counters") or {}).get("setpoints", 0)
-    out["flight_sim_s"] = cst.get("flight_sim_s")
-    out["flight_wall_s"] = cst.get("flight_wall_s")
-    out["companion_peak_rss_mb"] = cst.get("peak_rss_mb")
-    out["sitl_peak_rss_mb"] = sst.get("peak_rss_mb")
-    out["lockstep_timeouts"] = sst.get("lockstep_timeouts")
-    return out
+    return {
+        "realtime_factor": cst.get("flight_realtime_factor") or cst.get("realtime_factor"),
+        "latency_p50_us": clat["p50"] * 1e3 if "p50" in clat else None,
+        "latency_p99_us": clat["p99"] * 1e3 if "p99" in clat else None,
+        "latency_sitl_p50_us": slat["p50"] * 1e3 if "p50" in slat else None,
+        "latency_sitl_p99_us": slat["p99"] * 1e3 if "p99" in slat else None,
+        "setpoints": (cst.get("counters") or {}).get("setpoints", 0),
+        "flight_sim_s": cst.get("flight_sim_s"),
+        "flight_wall_s": cst.get("flight_wall_s"),
+        "companion_peak_rss_mb": cst.get("peak_rss_mb"),
+        "sitl_peak_rss_mb": sst.get("peak_rss_mb"),
+        "lockstep_timeouts": sst.get("lockstep_timeouts"),
+    }
 
 
 def format_summary(s: dict) -> str:

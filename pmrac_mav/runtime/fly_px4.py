@@ -62,7 +62,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .fly import output_dir, stop_child, tracking_summary
+from .fly import output_dir, process_figures, stop_child, tracking_summary
 
 OUTPUTS_PX4 = ("actuators-dds", "rates-mavlink")
 INSTANCES = (8, 9)
@@ -406,20 +406,9 @@ def summarise_px4(sc, truth_path: Path, comp_log: Path, scen_s: float, climb_s: 
     out["lambda_hat_err_after_fault"] = (lambda_errors_after_faults(sc.events, series, scen_s)
                                          if estimated and series else None)
     out["theta_d_pos_hat_final_n"] = est.get("theta_d_pos_n") if adaptive else None
-    out["realtime_factor"] = cst.get("flight_realtime_factor") or cst.get("realtime_factor")
-    clat = cst.get("latency_ms") or {}
-    out["latency_p50_us"] = clat["p50"] * 1e3 if "p50" in clat else None
-    out["latency_p99_us"] = clat["p99"] * 1e3 if "p99" in clat else None
-    out["latency_sitl_p50_us"] = None
-    out["latency_sitl_p99_us"] = None
-    out["setpoints"] = (cst.get("counters") or {}).get("setpoints", 0)
-    out["flight_sim_s"] = cst.get("flight_sim_s")
-    out["flight_wall_s"] = cst.get("flight_wall_s")
+    out.update(process_figures(cst, {}))                 # no SITL process: its figures are None
     fw = cst.get("flight_wall_s") or cst.get("wall_span_s")
     out["inner_loop_hz"] = round(out["setpoints"] / fw, 1) if fw else None
-    out["companion_peak_rss_mb"] = cst.get("peak_rss_mb")
-    out["sitl_peak_rss_mb"] = None
-    out["lockstep_timeouts"] = None
     out["plant_lockstep_realtime_factor"] = simsum.get("lockstep_realtime_factor")
     out["px4_answer_latency_ms_p50"] = simsum.get("answer_latency_ms_p50")
     out["px4_answer_latency_ms_p99"] = simsum.get("answer_latency_ms_p99")
