@@ -27,6 +27,7 @@ from .core import layout as L
 from .core.constants import G
 from .core.step import inner_step, outer_step
 from .model import effectiveness as eff
+from .model import rotor_loss as rl
 
 
 #: Floor of the effectiveness the allocator acts on (the estimate itself keeps
@@ -83,7 +84,8 @@ def _state_limit(limit, gain) -> np.ndarray:
 
 
 def _design_constants() -> tuple:
-    return (ALLOC_LAMBDA_FLOOR, CANCEL_BANDWIDTH_RAD_S, LAMBDA_HORIZONTAL_WEIGHT, VERTICAL_DISTURBANCE_LEAK_1_S)
+    return (ALLOC_LAMBDA_FLOOR, CANCEL_BANDWIDTH_RAD_S, LAMBDA_HORIZONTAL_WEIGHT, VERTICAL_DISTURBANCE_LEAK_1_S,
+            rl.DEFAULTS)
 
 
 @functools.lru_cache(maxsize=32)
@@ -199,6 +201,7 @@ def _build_parameters(vehicle: VehicleConfig, config: ControllerConfig, architec
     put(L.P_D_LEAK_D, getattr(ad, "vertical_disturbance_leak_1_s", VERTICAL_DISTURBANCE_LEAK_1_S))
     put(L.P_ARCH, ARCHITECTURES.index(architecture))
     put(L.P_PARAM, PARAMETRISATIONS.index(ad.parametrisation))
+    rl.put_parameters(P, vehicle, getattr(config, "rotor_loss", rl.DEFAULTS))
     return P
 
 
@@ -217,6 +220,9 @@ def initial_state(P: np.ndarray) -> np.ndarray:
     S[L.S_LMM_SYM:L.S_LMM_SYM + 4] = P[L.P_BL:L.P_BL + 16].reshape(4, 4) @ np.ones(4)
     S[L.S_LTT:L.S_LTT + 4] = 0.5 * V_M.T @ np.ones(4)
     S[L.S_DINV:L.S_DINV + 4] = 1.0
+    S[L.S_RL_T_DETECT] = -1.0
+    S[L.S_RL_T_COND] = -1.0
+    S[L.S_RL_NBAR + 2] = -1.0
     return S
 
 
@@ -238,6 +244,12 @@ class Estimates:
     collective_hat: float = 1.0     # mean of diag(Λ̂): thrust effectiveness, mass-ambiguous in hover
     pattern_hat: np.ndarray = None  # diag(Λ̂) / collective: per-rotor pattern (observable from torques)
     allocation_static_steps: int = 0  # inner steps allocated with the static mixer (infeasible demand)
+    rotor_lost: int = 0             # rotor declared completely lost (1..4), 0: none
+    rotor_loss_t_s: float | None = None  # time of the last complete-loss detection (controller clock), None: never
+    rotor_loss_events: int = 0      # count of complete-loss detections
+    failure_mode: bool = False      # the relaxed-hover failure mode flies the vehicle
+    spin_rate_rad_s: float = 0.0    # failure mode: body rate about the spin axis
+    spin_axis_err_rad: float = 0.0  # failure mode: angle between the spin axis and the commanded thrust direction
 
     def as_dict(self) -> dict:
         return {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in self.__dict__.items()}
@@ -373,4 +385,10 @@ class Controller:
             collective_hat=coll,
             pattern_hat=lam / coll if coll > 0.0 else np.ones(4),
             allocation_static_steps=int(S[L.S_ALLOC_STATIC]),
+            rotor_lost=int(S[L.S_RL_ROTOR]),
+            rotor_loss_t_s=float(S[L.S_RL_T_DETECT]) if S[L.S_RL_T_DETECT] >= 0.0 else None,
+            rotor_loss_events=int(S[L.S_RL_EVENTS]),
+            failure_mode=bool(S[L.S_RL_MODE] > 0.5),
+            spin_rate_rad_s=float(S[L.S_RL_SPIN]),
+            spin_axis_err_rad=float(S[L.S_RL_AXIS_ERR]),
         )

@@ -16,7 +16,8 @@ Equations (DESIGN §3)::
 
     p_dot   = v
     m v_dot = m g e3 - R D_fv Rᵀ (v - w_wind) + f_prop + f_ext
-    J w_dot = -w × J w - D_tw w + tau_prop + tau_ext
+    J w_dot = -w × (J w + h_r) - D_tw w + tau_prop + tau_ext
+    h_r     = Σ_i -s_i J_r Omega_i e3,  Omega_i = Omega_max sqrt(T_act,i / T_max)  (rotor gyroscopic term)
     q_dot   = ½ q ⊗ (0, w)
     f_prop  = -(Σ T_act,i) R e3,   tau_prop = W_M T_act,   T_act,i = lam_i T_m,i
     T_m_dot = (clip(T_cmd, 0, T_max) - T_m) / tau_m
@@ -71,7 +72,9 @@ PL_WM = 37  # 12, moment map W_M (3x4, row-major): column i = [-y_i, x_i, s_i ka
 PL_TMAX = 49  # N, per-rotor max thrust
 PL_TAU_M = 50  # s, motor time constant
 PL_GROUND_Z = 51  # m, NED z of the ground plane
-PARAM_SIZE = 52
+PL_HROT = 52  # 4, rotor angular momentum about body z per sqrt(N) of applied thrust, signed:
+#              -s_i J_r Omega_max / sqrt(T_max) (the rotor turns against the yaw reaction on the body)
+PARAM_SIZE = 56
 
 # --- work (scratch) layout ------------------------------------------------------
 W_K1 = 0  # 13, RK4 stage derivatives
@@ -132,6 +135,7 @@ def plant_params(vehicle, ground_z_m: float = 0.0) -> np.ndarray:
     prm[PL_TMAX] = vehicle.thrust_max_n
     prm[PL_TAU_M] = vehicle.motor_tau_s
     prm[PL_GROUND_Z] = ground_z_m
+    prm[PL_HROT:PL_HROT + 4] = -vehicle.spins * vehicle.rotor_momentum_coeff
     return prm
 
 
@@ -213,8 +217,10 @@ def _deriv(s, so, tm, to, lam, wind, fext, text, prm, out, oo):
     out[oo + 8] = 0.5 * (qw * q - qx * r + qz * p)
     out[oo + 9] = 0.5 * (qw * r + qx * q - qy * p)
 
-    # J w_dot = -w × J w - D_tw w + W_M T_act + tau_ext
+    # J w_dot = -w × (J w + h_r) - D_tw w + W_M T_act + tau_ext; h_r = rotor momentum along body z
     jx, jy, jz = mat3_vec(prm, PL_J, p, q, r)
+    jz += (prm[PL_HROT] * math.sqrt(max(t0, 0.0)) + prm[PL_HROT + 1] * math.sqrt(max(t1, 0.0))
+           + prm[PL_HROT + 2] * math.sqrt(max(t2, 0.0)) + prm[PL_HROT + 3] * math.sqrt(max(t3, 0.0)))
     gx, gy, gz = cross3(p, q, r, jx, jy, jz)
     tx, ty, tz = mat34_vec(prm, PL_WM, t0, t1, t2, t3)
     dx, dy, dz = mat3_vec(prm, PL_DTW, p, q, r)

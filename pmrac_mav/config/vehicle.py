@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -48,7 +50,19 @@ class VehicleConfig:
     drag_rot_n_m_s_rad: tuple[float, ...] = param(
         unit="N m s/rad", lo=0.0, hi=10.0, shape=3, doc="rotational damping D_tw, diagonal"
     )
+    rotor_inertia_kg_m2: float = param(
+        0.0, unit="kg m^2", lo=0.0, hi=1.0, doc="inertia of one rotor (propeller + motor bell) about its axis; "
+        "0 = no rotor gyroscopic torque"
+    )
+    rotor_speed_max_rad_s: float = param(
+        0.0, unit="rad/s", lo=0.0, hi=1.0e5, doc="rotor speed at thrust_max_n (speed = max * sqrt(T / T_max))"
+    )
     source: str = param("", doc="where the numbers come from")
+
+    @property
+    def rotor_momentum_coeff(self) -> float:
+        """Rotor angular momentum per sqrt(N) of thrust: J_r Omega_max / sqrt(T_max) (N^-1/2 kg m^2/s)."""
+        return self.rotor_inertia_kg_m2 * self.rotor_speed_max_rad_s / math.sqrt(self.thrust_max_n)
 
     def validate(self, file=None, prefix=""):
         if len(self.rotors) != 4:

@@ -84,6 +84,29 @@ P_ALLOC_LMIN = _p("alloc_lam_min", 1)  # floor of λ̂ seen by the allocator (es
 P_CANCEL_W = _p("cancel_w", 1)         # rad/s, bandwidth of the disturbance cancellation in f_c (0 = unfiltered)
 P_LAM_HORIZ = _p("lam_horiz", 1)       # weight of the horizontal predictor error in the thrust-channel λ̂ law
 P_D_LEAK_D = _p("d_leak_d", 1)         # 1/s, leakage of θ̂_d,pos,D towards 0
+# complete rotor loss (pmrac_mav.core.rotor_loss): detection and the relaxed-hover failure mode
+P_RL_ENABLE = _p("rl_enable", 1)       # 1: the failure mode engages on a detection (0: detect and report only)
+P_RL_W_OBS = _p("rl_w_obs", 1)         # rad/s, bandwidth of the torque-residual filter
+P_RL_ALPHA_ON = _p("rl_alpha_on", 1)   # missing fraction of one rotor's thrust that declares it lost
+P_RL_ALPHA_BACK = _p("rl_alpha_back", 1)  # (failure mode) fraction below which the lost rotor counts as back (< 0)
+P_RL_CONFIRM_S = _p("rl_confirm_s", 1) # s, the loss condition must hold this long
+P_RL_S_MIN = _p("rl_s_min", 1)         # N, filtered thrust of a rotor below which its fraction is not judged
+P_RL_FIT = _p("rl_fit", 1)             # max |residual - single-rotor fit| / |residual|
+P_RL_TAU = _p("rl_tau", 1)             # s, motor lag of the monitor's thrust model
+P_RL_HROT = _p("rl_hrot", 4)           # rotor momentum along body z per sqrt(N), signed (0: not modelled)
+P_RL_AINV = _p("rl_ainv", 36)          # per lost rotor k: 3×3 map [T, τx, τy] -> thrusts of the others (ascending)
+P_RL_RHO = _p("rl_rho", 1)             # bias thrust of the opposite rotor / one neighbour's
+P_RL_KN = _p("rl_kn", 1)               # rad/s per rad: spin-axis direction error -> rate command
+P_RL_KW = _p("rl_kw", 1)               # 1/s, rate-loop bandwidth
+P_RL_KP_XY = _p("rl_kp_xy", 1)         # 1/s², horizontal position gain
+P_RL_KV_XY = _p("rl_kv_xy", 1)         # 1/s, horizontal velocity gain
+P_RL_KV_Z = _p("rl_kv_z", 1)           # 1/s, vertical velocity gain
+P_RL_V_DESC = _p("rl_v_desc", 1)       # m/s, descent speed (0: hold the altitude)
+P_RL_TILT_MAX = _p("rl_tilt_max", 1)   # rad, max angle of the commanded thrust direction
+P_RL_NTILT_MAX = _p("rl_ntilt_max", 1) # rad, max angle between the spin axis and body z
+P_RL_PROBE = _p("rl_probe", 1)         # N, thrust sent to the lost rotor (shows when it works again)
+P_RL_GROUND_Z = _p("rl_ground_z", 1)   # m, NED z of the ground for the descent (the local origin: 0)
+P_RL_FLARE_H = _p("rl_flare_h", 1)     # m, height over which the commanded tilt falls to 0 before touchdown
 P_SIZE = _p.size
 
 ARCH_BASELINE, ARCH_UNIFIED, ARCH_HIERARCHICAL = 0, 1, 2
@@ -139,6 +162,21 @@ S_TILT_LIMITED = _s("tilt_limited", 1)  # 1 if the last outer step clipped f_c b
 S_THD_POS_F = _s("th_d_pos_f", 3)     # N, low-pass of θ̂_d,pos used in f_c
 S_LAM_ALLOC = _s("lam_alloc", 8)       # λ̂_att, λ̂_pos floored for the allocator (scratch)
 S_ALLOC_STATIC = _s("alloc_static", 1) # count of inner steps allocated with the static mixer (infeasible Λ̂⁻¹ demand)
+# complete rotor loss (pmrac_mav.core.rotor_loss)
+S_RL_MODE = _s("rl_mode", 1)           # 0 normal, 1 failure mode (relaxed hover, descent)
+S_RL_ROTOR = _s("rl_rotor", 1)         # rotor declared lost, 1-based (0: none)
+S_RL_T_DETECT = _s("rl_t_detect", 1)   # s, time of the last detection (-1: none)
+S_RL_T_COND = _s("rl_t_cond", 1)       # s, since when the loss (or, in the failure mode, back) condition holds (-1)
+S_RL_EVENTS = _s("rl_events", 1)       # count of detections
+S_RL_SLAG = _s("rl_slag", 4)           # N, the monitor's motor-lag model of the sent thrusts
+S_RL_SF = _s("rl_sf", 4)               # N, applied thrust through the residual filter
+S_RL_DHAT = _s("rl_dhat", 3)           # N m, filtered torque residual J w_dot + w × (J w + h) + D w - W_M s
+S_RL_ALPHA = _s("rl_alpha", 4)         # per-rotor missing fraction of its thrust that explains the residual
+S_RL_F = _s("rl_f", 3)                 # N, failure mode: desired thrust force NED
+S_RL_HOLD = _s("rl_hold", 3)           # failure mode: hold point (N, E), 1 once set
+S_RL_NBAR = _s("rl_nbar", 3)           # spin axis in body (FRD, points up)
+S_RL_SPIN = _s("rl_spin", 1)           # rad/s, rate about the spin axis
+S_RL_AXIS_ERR = _s("rl_axis_err", 1)   # rad, angle between the spin axis and the commanded thrust direction
 S_SIZE = _s.size
 
 # ----------------------------------------------------------------- reference

@@ -19,10 +19,11 @@ from .layout import (
     ARCH_BASELINE, ARCH_HIERARCHICAL, ARCH_UNIFIED, P_ALLOC_LMIN, P_ARCH, P_CANCEL_W, P_DT_MAX, P_DT_MIN, P_FMAX, P_PARAM,
     P_TAU_M, P_THR_FAC, P_TMAX, PARAM_DIAGONAL, REF_YAW,
     S_ALLOC_STATIC, S_ARMED, S_CMD, S_FC, S_FC_BL, S_FROZEN, S_LAM_ALLOC, S_LAM_ATT, S_LAM_HAT, S_LAM_POS, S_LANDED, S_NACC,
-    S_NACC_T, S_N_PREV, S_REF, S_REJECTED, S_SATURATED, S_SAVG, S_SLAG, S_T_INNER, S_T_OUTER, S_TAU,
+    S_NACC_T, S_N_PREV, S_REF, S_REJECTED, S_RL_MODE, S_SATURATED, S_SAVG, S_SLAG, S_T_INNER, S_T_OUTER, S_TAU,
     S_TC, S_TH_AP_ATT, S_TH_AP_POS, S_TH_D_ATT, S_TH_D_POS, S_THD_POS_F, S_U, S_V_PREV, S_W_PREV, S_XIV, S_XIW,
 )
 from .mathk import clamp, quat_body_z
+from .rotor_loss import failure_inner, failure_outer, monitor
 
 
 @kernel
@@ -54,7 +55,7 @@ def _dt(S, i_t, P, t):
 @kernel
 def _adapting(S, P):
     return (int(P[P_ARCH]) != ARCH_BASELINE and S[S_ARMED] > 0.5 and S[S_LANDED] < 0.5
-            and S[S_FROZEN] < 0.5)
+            and S[S_FROZEN] < 0.5 and S[S_RL_MODE] < 0.5)
 
 
 @kernel
@@ -122,6 +123,8 @@ def outer_step(S, P, t, pos, vel, q, ref):
         fz -= vel[2] * S[S_TH_AP_POS + 2] + S[S_THD_POS_F + 2]
     limit_force(S, P, fx, fy, fz)
     desired_attitude(S, ref[REF_YAW])
+    if S[S_RL_MODE] > 0.5:
+        failure_outer(S, P, pos, vel)
     S[S_V_PREV] = vel[0]
     S[S_V_PREV + 1] = vel[1]
     S[S_V_PREV + 2] = vel[2]
@@ -166,6 +169,7 @@ def inner_step(S, P, t, q, omega, mix):
         S[S_NACC + 4 + i] -= bzy * sa
         S[S_NACC + 8 + i] -= bzz * sa
     S[S_NACC_T] += dt
+    monitor(S, P, t, omega, dt, armed and not landed and not first)
     if arch != ARCH_BASELINE:
         param = int(P[P_PARAM]) if arch == ARCH_HIERARCHICAL else PARAM_DIAGONAL
         attitude_predictor(S, P, param, omega[0], omega[1], omega[2], S[S_SAVG:S_SAVG + 4], dt,
@@ -227,7 +231,9 @@ def inner_step(S, P, t, q, omega, mix):
         if t_hat < 0.5 * Tc:
             sat = allocate(S, P, 0, lam_att, Tc, t0, t1, t2, mix, u)
             S[S_ALLOC_STATIC] += 1.0
-    S[S_SATURATED] = sat
     for i in range(4):
         S[S_CMD + i] = thrust_to_command(u[i], P[P_TMAX], P[P_THR_FAC])
+    if S[S_RL_MODE] > 0.5:
+        sat = failure_inner(S, P, q, omega, dt, landed)
+    S[S_SATURATED] = sat
     return sat

@@ -23,7 +23,7 @@ import numpy as np
 from ..core import layout as L
 from ..core.mathk import quat_to_euler
 from ..jit import kernel
-from sitl.dynamics import X_MOTOR, X_POS, X_Q, X_VEL
+from sitl.dynamics import X_MOTOR, X_OMEGA, X_POS, X_Q, X_VEL
 
 
 def _cols(prefix, names):
@@ -49,6 +49,10 @@ LOG_COLUMNS: tuple[tuple[str, str], ...] = tuple(
     + [(c, "attitude predictor error w - w_hat (rad/s)") for c in _cols("e_att", FRD)]
     + [(c, "wind velocity NED (m/s)") for c in _cols("wind", NED)]
     + [("saturated", "1 if a rotor was on a limit at the last inner tick")]
+    + [(c, "true body rates FRD (rad/s)") for c in _cols("rate", FRD)]
+    + [("rotor_lost", "rotor declared completely lost (1-4; 0: none)")]
+    + [("failure_mode", "1 while the relaxed-hover failure mode flies the vehicle")]
+    + [("spin_rate", "failure mode: body rate about the spin axis (rad/s)")]
 )
 COLUMN_NAMES = tuple(c for c, _ in LOG_COLUMNS)
 IDX = {c: i for i, c in enumerate(COLUMN_NAMES)}
@@ -81,6 +85,10 @@ C_E_POS = IDX["e_pos_n"]
 C_E_ATT = IDX["e_att_x"]
 C_WIND = IDX["wind_n"]
 C_SATURATED = IDX["saturated"]
+C_RATE = IDX["rate_x"]
+C_ROTOR_LOST = IDX["rotor_lost"]
+C_FAILURE_MODE = IDX["failure_mode"]
+C_SPIN_RATE = IDX["spin_rate"]
 
 
 @kernel
@@ -104,6 +112,11 @@ def log_row(r, t, x, lam, S, ref_pos, wind_ned):
         r[C_E_ATT + j] = S[L.S_E_ATT + j]
         r[C_WIND + j] = wind_ned[j]
     r[C_SATURATED] = S[L.S_SATURATED]
+    for j in range(3):
+        r[C_RATE + j] = x[X_OMEGA + j]
+    r[C_ROTOR_LOST] = S[L.S_RL_ROTOR]
+    r[C_FAILURE_MODE] = S[L.S_RL_MODE]
+    r[C_SPIN_RATE] = S[L.S_RL_SPIN]
 
 
 class FlightLog:

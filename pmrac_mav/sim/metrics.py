@@ -116,3 +116,57 @@ def step_response(t: np.ndarray, y: np.ndarray, t_step: float, y0: float, y1: fl
     s = settle_time(tt, err, 0.0, band_frac)
     rise = tt[np.argmax(yy >= 0.9)] if np.any(yy >= 0.9) else None
     return {"overshoot_frac": overshoot, "settle_2pct_s": s, "rise_90pct_s": float(rise) if rise is not None else None}
+
+
+#: Complete-loss outcome bars (docs/ROTOR_LOSS.md): touchdown no faster and no more tilted than this ...
+TOUCHDOWN_SPEED_OK_M_S = 1.5
+TOUCHDOWN_TILT_OK_DEG = 30.0
+#: ... or the position held within this distance of where the rotor was lost.
+HOLD_OK_M = 1.0
+LOST_EFFICIENCY = 1e-6
+
+
+def rotor_loss_metrics(log, est, ground_z_m: float = 0.0) -> dict:
+    """Detection and outcome of a complete rotor loss (efficiency 0) in ``log``; ``est``: the final estimates.
+
+    ``rotor_loss_t_s``: first row with a rotor at efficiency 0 (None: no loss);
+    ``rotor_loss_events``: the controller's count of detections (every one is
+    false when there was no loss); ``detection_delay_s``: detection time minus
+    loss time.  Touchdown: the first row after the loss at the ground, with the
+    downward speed and tilt (angle of body z from the vertical) of the row
+    before it; ``hold_err_m``: (no touchdown) the largest distance from the
+    position at the loss.  ``rotor_loss_severity`` = min(max(v/1.5 m/s,
+    tilt/30°), hold/1 m): a flight that did not crash survived the loss when it
+    is ≤ 1.
+    """
+    out = {"rotor_loss_events": int(est.rotor_loss_events), "rotor_lost": int(est.rotor_lost),
+           "failure_mode": bool(est.failure_mode), "rotor_loss_t_s": None, "detection_delay_s": None,
+           "touchdown_t_s": None, "touchdown_speed_m_s": None, "touchdown_tilt_deg": None,
+           "hold_err_m": None, "rotor_loss_severity": None}
+    t = log.t
+    if len(t) == 0:
+        return out
+    lam = log.cols("lambda_true", ROTORS)
+    lost = np.nonzero(lam.min(axis=1) <= LOST_EFFICIENCY)[0]
+    if len(lost) == 0:
+        return out
+    i0 = int(lost[0])
+    out["rotor_loss_t_s"] = float(t[i0])
+    if est.rotor_loss_t_s is not None and est.rotor_loss_t_s >= t[i0] - 1e-9:
+        out["detection_delay_s"] = float(est.rotor_loss_t_s - t[i0])
+    z = log.col("pos_d")
+    tilt = np.degrees(np.arccos(np.clip(np.cos(log.col("roll")) * np.cos(log.col("pitch")), -1.0, 1.0)))
+    ground = np.nonzero(z[i0:] >= ground_z_m - 1e-6)[0]
+    if len(ground):
+        j = i0 + int(ground[0])
+        k = max(j - 1, i0)
+        out["touchdown_t_s"] = float(t[j])
+        out["touchdown_speed_m_s"] = float(max(log.col("vel_d")[k], 0.0))
+        out["touchdown_tilt_deg"] = float(tilt[k])
+        out["rotor_loss_severity"] = max(out["touchdown_speed_m_s"] / TOUCHDOWN_SPEED_OK_M_S,
+                                         out["touchdown_tilt_deg"] / TOUCHDOWN_TILT_OK_DEG)
+    else:
+        pos = log.cols("pos")
+        out["hold_err_m"] = float(np.linalg.norm(pos[i0:] - pos[i0], axis=1).max())
+        out["rotor_loss_severity"] = out["hold_err_m"] / HOLD_OK_M
+    return out

@@ -40,7 +40,7 @@ from ..core.step import inner_step, outer_step
 from ..jit import kernel
 from ..model.trajectory import REF_SIZE, reference_at
 from .log import LOG_COLUMNS, FlightLog, log_row
-from .metrics import flight_metrics
+from .metrics import flight_metrics, rotor_loss_metrics
 from sitl.dynamics import CRASH_REASONS, PL_GROUND_Z, W_IMPACT_MAX, W_RESTING, X_POS, crash_check
 from sitl.plant import Plant, advance
 from sitl.sensors import M_OMEGA, M_POS, M_Q, M_VEL, MEAS_SIZE, SAMPLES_PER_CALL, sensor_latest
@@ -313,6 +313,7 @@ def simulate(scenario: ScenarioConfig, architecture: str = "baseline",
     est = ctrl.estimates()
     metrics["allocation_fallbacks"] = est.allocation_fallbacks
     metrics["rejected_inputs"] = est.rejected_inputs
+    metrics.update(rotor_loss_metrics(log, est, plant.ground_z_m))
     return SimResult(scenario=scenario, architecture=architecture, log=log, metrics=metrics,
                      crashed=plant.crashed, crash_reason=plant.crash_reason, wall_s=wall,
                      events_applied=list(timeline.applied))
