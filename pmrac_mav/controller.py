@@ -344,6 +344,16 @@ class Controller:
     rate_setpoint = _state_copy(L.S_WC, 3, "Body-rate command w_c (rad/s, FRD) of the last inner step, a copy.")
 
     @property
+    def rotor_lost(self) -> int:
+        """Rotor declared completely lost (1..4), 0 if none (cheap: no :meth:`estimates` snapshot)."""
+        return int(self.S[L.S_RL_ROTOR])
+
+    @property
+    def rotor_loss_events(self) -> int:
+        """Count of complete-rotor-loss detections so far."""
+        return int(self.S[L.S_RL_EVENTS])
+
+    @property
     def collective_thrust_n(self) -> float:
         """Collective thrust request ``T_c`` (N) of the last inner step."""
         return float(self.S[L.S_TC])

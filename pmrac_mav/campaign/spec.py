@@ -13,7 +13,7 @@ A campaign spec is a TOML file (every key validated; errors read
     #           base_events = "replace" | "keep", chunk_flights = 0 (auto)
     [success]                # a flight succeeds if it did not crash and its peak error <= max_peak_m
     max_peak_m = 1.0
-    metric = "pos_err_peak_m"   # or "post_event_peak_m"
+    metric = "pos_err_peak_m"   # or "post_event_peak_m", "rotor_loss_severity" (dimensionless, <= 1 survives)
     [params]                 # each one a fixed value or a table {dist = ..., ...}
     fault_rotor = { dist = "choice", values = [1, 2, 3, 4] }
     efficiency = { dist = "uniform", lo = 0.5, hi = 0.95 }
@@ -41,7 +41,8 @@ Timeline of a draw (the base scenario's events are replaced, or kept with
 turbulence; only if the speed or the turbulence is > 0), a ``rotor`` event at
 ``fault_time_s`` taking rotor ``fault_rotor`` (0 = all rotors) to
 ``efficiency`` over ``fault_ramp_s``, and a ``payload`` event at
-``payload_time_s`` when ``payload_kg`` > 0.  ``seed`` (the flight's sensor-noise
+``payload_time_s`` when ``payload_kg`` > 0; ``altitude_m`` moves the initial
+position and the hover reference of a hover base to that height.  ``seed`` (the flight's sensor-noise
 and turbulence seed) is an integer drawn from the draw's own stream unless the
 spec sets it.
 """
@@ -98,8 +99,13 @@ PARAMS: tuple[ParamDef, ...] = (
     ParamDef("payload_time_s", "float", 0.0, None, "s", "time the payload is attached", 0.0),
     ParamDef("vehicle", "str", None, None, "", "vehicle file (relative to the spec); default: the base's", None),
     ParamDef("seed", "int", 0, SEED_MAX, "", "flight RNG seed (sensor noise, turbulence); default: drawn", None),
+    ParamDef("altitude_m", "float", 0.5, 1000.0, "m", "hover height: initial position and hover reference "
+             "(hover base scenario); default: the base's", None),
 )
 PARAM_INDEX = {p.name: i for i, p in enumerate(PARAMS)}
+#: Metrics a spec's [success] may bound (``metric <= max_peak_m``); ``rotor_loss_severity`` is
+#: dimensionless (≤ 1: the vehicle survived a complete rotor loss, :func:`pmrac_mav.sim.metrics.rotor_loss_metrics`).
+SUCCESS_METRICS = ("pos_err_peak_m", "post_event_peak_m", "rotor_loss_severity")
 _TIME_PARAMS = ("fault_time_s", "wind_time_s", "payload_time_s")
 _TOP_KEYS = ("name", "description", "scenario", "controllers", "controller", "parametrisation", "draws",
              "seed", "duration_s", "base_events", "chunk_flights", "success", "params")
@@ -418,8 +424,8 @@ def spec_from_dict(data: dict, *, file: str | Path | None = None, base_dir: str 
         raise ConfigError(file, "success", f"expected a table, got {succ_raw!r}")
     _keys(succ_raw, ("max_peak_m", "metric"), "success", file)
     metric = succ_raw.get("metric", "pos_err_peak_m")
-    if metric not in ("pos_err_peak_m", "post_event_peak_m"):
-        raise ConfigError(file, "success.metric", f"{metric!r} is not one of pos_err_peak_m, post_event_peak_m")
+    if metric not in SUCCESS_METRICS:
+        raise ConfigError(file, "success.metric", f"{metric!r} is not one of {', '.join(SUCCESS_METRICS)}")
     success = SuccessCriterion(_num(succ_raw.get("max_peak_m", 1.0), "success.max_peak_m", file, 0.001,
                                     1000.0, unit="m"), metric)
 
@@ -454,6 +460,9 @@ def spec_from_dict(data: dict, *, file: str | Path | None = None, base_dir: str 
         if sup[1] > min(n_rot):
             raise ConfigError(file, "params.fault_rotor", f"rotor {sup[1]:g} out of range [0, {min(n_rot)}] "
                                                           f"(the vehicle has {min(n_rot)} rotors)")
+    if "altitude_m" in params and base.reference.kind != "hover":
+        raise ConfigError(file, "params.altitude_m", f"needs a hover base scenario, got a {base.reference.kind!r} "
+                                                     f"reference")
     grid = tuple(n for n, d in params.items() if d.kind == "grid")
     spec = CampaignSpec(
         name=name, description=desc, file=Path(file).resolve() if file is not None else None, base=base,
@@ -546,8 +555,14 @@ def flight_scenario(spec: CampaignSpec, values: dict) -> ScenarioConfig:
     if values["payload_kg"] > 0.0:
         events.append(PayloadEvent(t_s=values["payload_time_s"], mass_kg=values["payload_kg"]))
     events.sort(key=lambda e: e.t_s)
+    extra = {}
+    if values.get("altitude_m") is not None:
+        h = -float(values["altitude_m"])
+        ini, ref = spec.base.initial, spec.base.reference
+        extra = {"initial": dataclasses.replace(ini, position_ned_m=(*ini.position_ned_m[:2], h)),
+                 "reference": dataclasses.replace(ref, position_ned_m=(*ref.position_ned_m[:2], h))}
     return dataclasses.replace(spec.base, name=spec.base.name, duration_s=spec.duration_s, seed=values["seed"],
-                               vehicle=vehicle, vehicle_path=vpath, events=tuple(events))
+                               vehicle=vehicle, vehicle_path=vpath, events=tuple(events), **extra)
 
 
 # --------------------------------------------------------------------------- scenario TOML of a draw
@@ -605,6 +620,9 @@ def scenario_toml(spec: CampaignSpec, n: int) -> str:
         raw["vehicle"] = str(sc.vehicle_path)
     if spec.controller_path is not None:
         raw["controller"] = str(spec.controller_path)
+    if values.get("altitude_m") is not None:
+        raw["initial"]["position_ned_m"] = list(sc.initial.position_ned_m)
+        raw["reference"]["position_ned_m"] = list(sc.reference.position_ned_m)
     raw["events"] = [_event_table(e) for e in sc.events]
     if not raw["events"]:
         del raw["events"]

@@ -302,7 +302,7 @@ def failure_inner(S, P, q, omega, dt, landed):
         d = max(d, (x1 - tmax) / P[base + 3])
     if x2 > tmax and P[base + 6] > 0.0:
         d = max(d, (x2 - tmax) / P[base + 6])
-    d = min(d, 0.3 * T)
+    d = min(d, T)
     x0 -= d * P[base]
     x1 -= d * P[base + 3]
     x2 -= d * P[base + 6]

@@ -27,7 +27,7 @@ class RotorLossDesign:
     confirm_s: float = 0.006        # the condition must hold this long (3 inner steps at 500 Hz)
     s_min_n: float = 0.4            # thrust below which a rotor's fraction is not judged
     fit_max: float = 0.35           # relative misfit of the single-rotor explanation
-    rho: float = 0.05               # opposite rotor's bias / a neighbour's thrust
+    rho: float = 0.03               # opposite rotor's bias / a neighbour's thrust
     kn_rad_s: float = 4.0           # spin-axis direction -> rate command
     kw_1_s: float = 25.0            # rate loop
     kp_xy: float = 0.6              # horizontal position gain (1/s²)

@@ -273,6 +273,7 @@ class CompanionCore:
         self.say = say or (lambda text: print(text, file=sys.stderr, flush=True))
         self.outbox: list = []
         self.counters: Counter = Counter()
+        self._rotor_lost = 0  # rotor the controller declared lost (0: none), for the event line
         self.phase = Phase.CONNECTING
         self.transitions: deque = deque(maxlen=100)   # (wall, from, to, why)
         self.error: CompanionError | None = None
@@ -588,6 +589,8 @@ class CompanionCore:
         if self.flying and self._outer_done:
             _, cmd = self.ctrl.update_inner(t, self._q, self._w)
             self._cmd[:] = cmd
+            if self.ctrl.rotor_lost != self._rotor_lost:
+                self._rotor_loss_changed(t)
             if self.rates_output:
                 self._rt = rates_thrust(self.ctrl)
         else:
@@ -729,6 +732,20 @@ class CompanionCore:
             t0 = self.gate.t_att if self.gate.t_att is not None else 0.0
         self._t0 = t0
 
+    def _rotor_loss_changed(self, t: float) -> None:
+        """A complete rotor loss declared (or the rotor working again): one line, a log event."""
+        k = self.ctrl.rotor_lost
+        if k:
+            text = (f"ROTOR LOSS: rotor {k} lost at t = {t:.3f} s: relaxed-hover failure mode "
+                    f"(yaw given up), descending to land")
+        else:
+            text = f"ROTOR LOSS: rotor {self._rotor_lost} works again at t = {t:.3f} s: normal control"
+        self._rotor_lost = k
+        self.counters["rotor_loss_events"] = self.ctrl.rotor_loss_events
+        self.say(text)
+        if self.log is not None:
+            self.log.event(text, "CRITICAL" if k else "WARNING")
+
     def _publish_estimates(self, t_us: int) -> None:
         est = self.ctrl.estimates()
         values = [(f"lam_hat_{i + 1}", est.lambda_hat[i]) for i in range(4)]
@@ -742,6 +759,8 @@ class CompanionCore:
         pattern = getattr(est, "pattern_hat", None)
         if pattern is not None:
             values += [(f"lam_pat_{i + 1}", pattern[i]) for i in range(len(pattern))]
+        values += [("rotor_lost", est.rotor_lost), ("fail_mode", float(est.failure_mode)),
+                   ("spin_rate", est.spin_rate_rad_s)]
         self.outbox.append(EstimateValues(t_us, tuple((n, float(v)) for n, v in values)))
         self.counters["estimates"] += 1
 
@@ -773,6 +792,11 @@ class CompanionCore:
         for i, a in enumerate("wxyz"):
             row[f"q{a}"] = self._q[i]
         row["saturated"] = float(self.ctrl.saturated) if hasattr(self.ctrl, "saturated") else math.nan
+        row["rotor_lost"] = est.rotor_lost
+        row["failure_mode"] = float(est.failure_mode)
+        row["spin_rate"] = est.spin_rate_rad_s
+        for i, a in enumerate("xyz"):
+            row[f"rate_{a}"] = self._w[i]
         self.log.write(row)
 
     # ------------------------------------------------------------------ safety and exit

@@ -372,8 +372,37 @@ def summarise(sc, truth_path: Path, scen_s: float, cst: dict, sst: dict, *, cont
     # rates-mavlink: PX4 allocates, the effectiveness is not estimated (λ̂ stays at its initial 1)
     out["lambda_hat_final"] = est.get("lambda_hat") if adaptive and cst.get("output") != "rates-mavlink" else None
     out["theta_d_pos_hat_final_n"] = est.get("theta_d_pos_n") if adaptive else None
+    if t.size:
+        out.update(rotor_loss_summary(sc, truth, scen_s, est))
     out.update(process_figures(cst, sst))
     return out
+
+
+_ROTOR_LOSS_COLUMNS = ("t_s", "pos_n", "pos_e", "pos_d", "vel_d", "roll", "pitch",
+                       "lambda_true_1", "lambda_true_2", "lambda_true_3", "lambda_true_4")
+
+
+def rotor_loss_summary(sc, truth: dict, scen_s: float, est: dict) -> dict:
+    """:func:`pmrac_mav.sim.metrics.rotor_loss_metrics` of a flown scenario: the truth log on the SITL's
+    clock (the clock of the companion's samples, so the detection time compares) and the companion's
+    final estimates (``est``: :meth:`Estimates.as_dict`).  The loss time is the scenario's first
+    complete-loss event (``motor_off`` or efficiency 0) on the SITL clock."""
+    from types import SimpleNamespace
+
+    from ..sim.log import FlightLog
+    from ..sim.metrics import rotor_loss_metrics
+
+    s = truth["scenario_t_s"]
+    m = np.isfinite(s) & (s >= -1e-6) & (s <= scen_s + 1e-6)
+    log = FlightLog(np.column_stack([truth[c][m] for c in _ROTOR_LOSS_COLUMNS]), {}, _ROTOR_LOSS_COLUMNS)
+    e = SimpleNamespace(rotor_loss_events=est.get("rotor_loss_events", 0), rotor_lost=est.get("rotor_lost", 0),
+                        failure_mode=est.get("failure_mode", False), rotor_loss_t_s=est.get("rotor_loss_t_s"))
+    losses = [ev.t_s for ev in sc.events if ev.type == "motor_off"
+              or (ev.type == "rotor" and ev.efficiency <= 0.0 and ev.ramp_s <= 0.0)]
+    loss_t = None
+    if losses and np.any(m):
+        loss_t = float(np.median(truth["t_s"][m] - s[m])) + min(losses)  # SITL clock = scenario time + origin
+    return rotor_loss_metrics(log, e, loss_t_s=loss_t)
 
 
 def process_figures(cst: dict, sst: dict) -> dict:

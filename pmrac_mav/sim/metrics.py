@@ -126,7 +126,7 @@ HOLD_OK_M = 1.0
 LOST_EFFICIENCY = 1e-6
 
 
-def rotor_loss_metrics(log, est, ground_z_m: float = 0.0) -> dict:
+def rotor_loss_metrics(log, est, ground_z_m: float = 0.0, loss_t_s: float | None = None) -> dict:
     """Detection and outcome of a complete rotor loss (efficiency 0) in ``log``; ``est``: the final estimates.
 
     ``rotor_loss_t_s``: first row with a rotor at efficiency 0 (None: no loss);
@@ -137,7 +137,8 @@ def rotor_loss_metrics(log, est, ground_z_m: float = 0.0) -> dict:
     before it; ``hold_err_m``: (no touchdown) the largest distance from the
     position at the loss.  ``rotor_loss_severity`` = min(max(v/1.5 m/s,
     tilt/30°), hold/1 m): a flight that did not crash survived the loss when it
-    is ≤ 1.
+    is ≤ 1.  ``loss_t_s`` (on the log's clock) overrides the loss time read from
+    the rows (a log with coarse rows: the event time itself).
     """
     out = {"rotor_loss_events": int(est.rotor_loss_events), "rotor_lost": int(est.rotor_lost),
            "failure_mode": bool(est.failure_mode), "rotor_loss_t_s": None, "detection_delay_s": None,
@@ -151,9 +152,10 @@ def rotor_loss_metrics(log, est, ground_z_m: float = 0.0) -> dict:
     if len(lost) == 0:
         return out
     i0 = int(lost[0])
-    out["rotor_loss_t_s"] = float(t[i0])
-    if est.rotor_loss_t_s is not None and est.rotor_loss_t_s >= t[i0] - 1e-9:
-        out["detection_delay_s"] = float(est.rotor_loss_t_s - t[i0])
+    t_loss = float(t[i0]) if loss_t_s is None else float(loss_t_s)
+    out["rotor_loss_t_s"] = t_loss
+    if est.rotor_loss_t_s is not None and est.rotor_loss_t_s >= t_loss - 1e-9:
+        out["detection_delay_s"] = float(est.rotor_loss_t_s - t_loss)
     z = log.col("pos_d")
     tilt = np.degrees(np.arccos(np.clip(np.cos(log.col("roll")) * np.cos(log.col("pitch")), -1.0, 1.0)))
     ground = np.nonzero(z[i0:] >= ground_z_m - 1e-6)[0]
