@@ -158,6 +158,8 @@ def monitor(S, P, t, omega, dt, active):
             S[S_XIW + j] = 0.0
             S[S_RL_DHAT + j] = 0.0
         return 2
+    if S[S_RL_ROTOR] > 0.5:  # detect-only (failure mode disabled): the declaration latches
+        return 0
     S[S_RL_ROTOR] = best + 1.0
     S[S_RL_T_DETECT] = t
     S[S_RL_EVENTS] += 1.0
