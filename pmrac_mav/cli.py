@@ -422,6 +422,9 @@ def build_parser() -> argparse.ArgumentParser:
                     "when the log does not record them (e.g. px4_sih_quadx for a companion or truth log)")
     pl.set_defaults(func=cmd_plot)
 
+    from .vehicle_cli import add_subcommands as add_vehicle  # gains, vehicle from-px4
+    add_vehicle(sub)
+
     try:
         from .bench import add_subcommand as add_bench
     except ImportError:

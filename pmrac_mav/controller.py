@@ -24,9 +24,9 @@ import numpy as np
 from .config.controller import ARCHITECTURES, PARAMETRISATIONS, ControllerConfig
 from .config.vehicle import VehicleConfig
 from .core import layout as L
-from .core.constants import G
 from .core.step import inner_step, outer_step
 from .model import effectiveness as eff
+from .model.gains import resolve as resolve_gains
 
 
 #: Floor of the effectiveness the allocator acts on (the estimate itself keeps
@@ -35,28 +35,6 @@ from .model import effectiveness as eff
 ALLOC_LAMBDA_FLOOR = 0.5
 #: Bandwidth (rad/s) of the low-pass through which θ̂_d,pos enters f_c.
 CANCEL_BANDWIDTH_RAD_S = 0.0
-
-
-#: The adaptation gains of the configuration are those of the reference
-#: vehicle (the PX4 SIH quad: 1 kg, J = diag(0.025, 0.025, 0.030) kg m²,
-#: 0.2 m arm offsets, κ = 0.02 m).  Each law's gain is rescaled by the
-#: vehicle's input gain so that the estimator bandwidths, which go as
-#: Γ·|B|², are the same on every vehicle; without it a 0.5 kg quad with
-#: J = 0.003 kg m² adapts 3–4× faster and rings at the control rate.
-REF_MASS_KG = 1.0
-REF_INERTIA_KG_M2 = (0.025, 0.025, 0.030)
-
-
-def _att_lambda_metric(W_M: np.ndarray, J: np.ndarray, hover_thrust_n: float) -> float:
-    """``Σ_i |J⁻¹ W_M[:, i]|² s_h²``: the hover excitation of the attitude λ̂ law (its loop gain per Γ)."""
-    gains = np.linalg.solve(J, W_M) * hover_thrust_n
-    return float((gains ** 2).sum())
-
-
-def _ref_att_lambda_metric() -> float:
-    r, k = 0.2, 0.02
-    W = np.array([[r, -r, -r, r], [r, -r, r, -r], [k, k, -k, -k]])
-    return _att_lambda_metric(W, np.diag(REF_INERTIA_KG_M2), REF_MASS_KG * G / 4.0)
 
 
 #: Weight of the horizontal predictor error in the thrust-channel λ̂ law
@@ -111,6 +89,8 @@ def _build_parameters(vehicle: VehicleConfig, config: ControllerConfig, architec
     if vehicle.n_rotors != 4:
         raise ControllerError("only quadrotors (4 rotors) are supported")
     P = np.zeros(L.P_SIZE)
+    # absent gains derived from the vehicle's physics (docs/GAINS.md)
+    config = resolve_gains(vehicle, config)
     pos, att, ad = config.position, config.attitude, config.adaptive
     J = vehicle.inertia
     W_M = eff.moment_map(vehicle)
@@ -167,17 +147,11 @@ def _build_parameters(vehicle: VehicleConfig, config: ControllerConfig, architec
     put(L.P_KPRED_ATT, a.k_pred)
     put(L.P_KPRED_POS, p.k_pred)
     put(L.P_G_AP_ATT, a.gamma_theta_ap)
-    # θ̂_d,att: bandwidth √Γ / J_ii  ->  Γ scaled by (J_ii / J_ref,ii)²
-    put(L.P_G_D_ATT, np.asarray(a.gamma_theta_d, dtype=float)
-        * (np.diag(J) / np.asarray(REF_INERTIA_KG_M2)) ** 2)
-    att_scale = _ref_att_lambda_metric() / _att_lambda_metric(W_M, J, vehicle.mass_kg * G / 4.0)
-    put(L.P_G_L_ATT, a.gamma_lambda * att_scale)
+    # Γ's are physical (derived per vehicle by model.gains, or given in the file)
+    put(L.P_G_D_ATT, a.gamma_theta_d)
+    put(L.P_G_L_ATT, a.gamma_lambda)
     put(L.P_G_AP_POS, p.gamma_theta_ap)
-    # Γ_d,pos acts per unit mass²: θ̂_d/m (the disturbance acceleration) then
-    # adapts at the same rate on every vehicle (√Γ/m would otherwise set the
-    # estimator's natural frequency, doubling it on a 0.5 kg quad and making
-    # it ring at the outer-loop rate).  The default vehicle has m = 1 kg.
-    put(L.P_G_D_POS, np.asarray(p.gamma_theta_d, dtype=float) * (vehicle.mass_kg / REF_MASS_KG) ** 2)
+    put(L.P_G_D_POS, p.gamma_theta_d)
     put(L.P_G_L_POS, p.gamma_lambda)
     put(L.P_AP_MAX_ATT, a.theta_ap_max)
     put(L.P_D_MAX_ATT, a.theta_d_max)
@@ -256,7 +230,8 @@ class Controller:
     def __init__(self, vehicle: VehicleConfig, config: ControllerConfig | None = None,
                  architecture: str = "hierarchical"):
         self.vehicle = vehicle
-        self.config = config if config is not None else ControllerConfig()
+        # the configuration with every absent gain derived for this vehicle
+        self.config = resolve_gains(vehicle, config if config is not None else ControllerConfig())
         self.architecture = architecture
         self.P = build_parameters(vehicle, self.config, architecture)
         self.S = initial_state(self.P)

@@ -1,8 +1,12 @@
 """Controller configuration: baseline gains (DESIGN §4) and adaptive settings (§5, §6).
 
-The defaults are the tuned baseline of the default vehicle
-(configs/controllers/default.toml repeats them with comments); the adaptive
-architectures use exactly the same baseline gains.
+Every gain that depends on the vehicle (baseline K's, predictor ``K_pred``,
+Γ's, projection bounds) defaults to ``None``: it is then derived from the
+vehicle's physics and the user-facing targets of :class:`GainTargets`
+(:func:`pmrac_mav.model.gains.resolve`, equations in docs/GAINS.md).  A value
+given in a controller file overrides its derivation.  The default targets
+reproduce the tuned gains of the default vehicle (PX4 SIH quad-X); the
+adaptive architectures use exactly the same baseline gains.
 """
 
 from __future__ import annotations
@@ -20,12 +24,14 @@ PARAMETRISATIONS = ("diagonal", "full", "symmetric")
 class PositionGains:
     """Outer loop, thesis (14): P on position, PI on velocity (NED)."""
 
-    kp: tuple[float, ...] = param((1.8, 1.8, 2.0), unit="1/s", lo=0.0, hi=50.0, shape=3, doc="K_p, N E D")
-    kv: tuple[float, ...] = param((4.5, 4.5, 6.0), unit="N s/m", lo=0.0, hi=500.0, shape=3, doc="K_v")
-    kiv: tuple[float, ...] = param((0.6, 0.6, 4.0), unit="N/m", lo=0.0, hi=500.0, shape=3, doc="K_iv")
-    integrator_limit_n: tuple[float, ...] = param(
-        (7.0, 7.0, 7.0), unit="N", lo=0.0, hi=1000.0, shape=3,
-        doc="anti-windup clamp on the integral force |K_iv x_iv|"
+    kp: tuple[float, ...] | None = param(None, unit="1/s", lo=0.0, hi=50.0, shape=3,
+                                         doc="K_p, N E D (absent: derived)")
+    kv: tuple[float, ...] | None = param(None, unit="N s/m", lo=0.0, hi=5000.0, shape=3, doc="K_v (absent: derived)")
+    kiv: tuple[float, ...] | None = param(None, unit="N/m", lo=0.0, hi=5000.0, shape=3,
+                                          doc="K_iv (absent: derived)")
+    integrator_limit_n: tuple[float, ...] | None = param(
+        None, unit="N", lo=0.0, hi=10000.0, shape=3,
+        doc="anti-windup clamp on the integral force |K_iv x_iv| (absent: derived)"
     )
     vel_max_xy_m_s: float = param(5.0, unit="m/s", lo=0.1, hi=50.0, doc="sat_vmax, horizontal")
     vel_max_z_m_s: float = param(3.0, unit="m/s", lo=0.1, hi=20.0, doc="sat_vmax, vertical")
@@ -38,15 +44,18 @@ class PositionGains:
 class AttitudeGains:
     """Attitude loop (PX4 AttitudeControl style) and rate loop, thesis (15)."""
 
-    k_att: tuple[float, ...] = param((7.0, 7.0, 3.0), unit="1/s", lo=0.0, hi=50.0, shape=3, doc="roll pitch yaw")
+    k_att: tuple[float, ...] | None = param(None, unit="1/s", lo=0.0, hi=50.0, shape=3,
+                                            doc="roll pitch yaw (absent: derived)")
     rate_max_rad_s: tuple[float, ...] = param(
         (4.0, 4.0, 2.0), unit="rad/s", lo=0.1, hi=30.0, shape=3, doc="limit on w_c"
     )
-    kw: tuple[float, ...] = param((0.30, 0.30, 0.20), unit="N m s/rad", lo=0.0, hi=50.0, shape=3, doc="K_w")
-    kiw: tuple[float, ...] = param((0.30, 0.30, 0.10), unit="N m/rad", lo=0.0, hi=50.0, shape=3, doc="K_iw")
-    integrator_limit_n_m: tuple[float, ...] = param(
-        (0.4, 0.4, 0.1), unit="N m", lo=0.0, hi=100.0, shape=3,
-        doc="anti-windup clamp on the integral torque |K_iw x_iw|"
+    kw: tuple[float, ...] | None = param(None, unit="N m s/rad", lo=0.0, hi=50.0, shape=3,
+                                         doc="K_w (absent: derived)")
+    kiw: tuple[float, ...] | None = param(None, unit="N m/rad", lo=0.0, hi=50.0, shape=3,
+                                          doc="K_iw (absent: derived)")
+    integrator_limit_n_m: tuple[float, ...] | None = param(
+        None, unit="N m", lo=0.0, hi=100.0, shape=3,
+        doc="anti-windup clamp on the integral torque |K_iw x_iw| (absent: derived)"
     )
     rate_ff_tau_s: float = param(
         0.0, unit="s", lo=0.0, hi=1.0, doc="filter of the J w_c_dot feed-forward; 0 disables it"
@@ -57,12 +66,17 @@ class AttitudeGains:
 class SubsystemAdaptation:
     """Predictor and update-law gains of one subsystem (attitude or position)."""
 
-    k_pred: tuple[float, ...] = param(unit="1/s", lo=0.0, hi=1e4, shape=3, doc="K_pred (L = A + K_pred)")
-    gamma_theta_ap: tuple[float, ...] = param(lo=0.0, hi=1e6, shape=3, doc="diagonal Γ for θ_Ap (damping mismatch)")
-    gamma_theta_d: tuple[float, ...] = param(lo=0.0, hi=1e6, shape=3, doc="diagonal Γ for θ_d (disturbance)")
-    gamma_lambda: float = param(unit="", lo=0.0, hi=1e6, doc="Γ for the effectiveness estimate")
+    k_pred: tuple[float, ...] | None = param(None, unit="1/s", lo=0.0, hi=1e4, shape=3,
+                                             doc="K_pred (L = A + K_pred; absent: derived)")
+    gamma_theta_ap: tuple[float, ...] = param((0.0, 0.0, 0.0), lo=0.0, hi=1e6, shape=3,
+                                              doc="diagonal Γ for θ_Ap (damping mismatch; 0: off)")
+    gamma_theta_d: tuple[float, ...] | None = param(None, lo=0.0, hi=1e7, shape=3,
+                                                    doc="diagonal Γ for θ_d (disturbance; absent: derived)")
+    gamma_lambda: float | None = param(None, unit="", lo=0.0, hi=1e6,
+                                       doc="Γ for the effectiveness estimate (absent: derived)")
     theta_ap_max: float = param(unit="", lo=1e-6, hi=1e6, doc="projection bound |θ_Ap|")
-    theta_d_max: float = param(unit="N or N m", lo=1e-6, hi=1e6, doc="projection bound |θ_d|")
+    theta_d_max: float | None = param(None, unit="N or N m", lo=1e-6, hi=1e6,
+                                      doc="projection bound |θ_d| (absent: derived)")
     dead_zone: float = param(0.0, unit="rad/s or m/s", lo=0.0, hi=10.0,
                              doc="freeze the laws while |e| is below this (0 = off)")
 
@@ -75,17 +89,11 @@ class AdaptiveConfig:
         "symmetric", choices=PARAMETRISATIONS, doc="attitude effectiveness parametrisation (§5.3)"
     )
     attitude: SubsystemAdaptation = param(
-        default_factory=lambda: SubsystemAdaptation(
-            k_pred=(40.0, 40.0, 40.0), gamma_theta_ap=(0.0, 0.0, 0.0), gamma_theta_d=(2e-4, 2e-4, 2e-4),
-            gamma_lambda=1.0, theta_ap_max=0.05, theta_d_max=0.5,
-        ),
+        default_factory=lambda: SubsystemAdaptation(theta_ap_max=0.05),
         doc="attitude subsystem (§5.1)",
     )
     position: SubsystemAdaptation = param(
-        default_factory=lambda: SubsystemAdaptation(
-            k_pred=(5.0, 5.0, 5.0), gamma_theta_ap=(0.0, 0.0, 0.0), gamma_theta_d=(1200.0, 1200.0, 5.0),
-            gamma_lambda=1.0, theta_ap_max=2.0, theta_d_max=8.0,
-        ),
+        default_factory=lambda: SubsystemAdaptation(theta_ap_max=2.0),
         doc="position subsystem (§5.2)",
     )
     projection_eps: float = param(0.1, lo=1e-3, hi=1.0, doc="ε of the projection operator")
@@ -114,9 +122,59 @@ class AdaptiveConfig:
 
 
 @dataclass(frozen=True, kw_only=True)
+class GainTargets:
+    """User-facing targets from which absent gains are derived (docs/GAINS.md; pairs are
+    (horizontal, vertical) for the position loop and (roll/pitch, yaw) for the attitude loops).
+
+    The defaults are the closed-loop figures of the tuned gains on the PX4 SIH quad-X, so the
+    derivation reproduces them there (1 kg, J = diag(0.025, 0.025, 0.030), 4 × 5 N, τ_m 0.05 s).
+    """
+
+    position_bandwidth_rad_s: tuple[float, ...] = param(
+        (1.8, 2.0), unit="rad/s", lo=0.01, hi=50.0, shape=2, doc="ω_p: K_p = ω_p (position loop)")
+    velocity_bandwidth_rad_s: tuple[float, ...] = param(
+        (5.5, 7.0), unit="rad/s", lo=0.05, hi=200.0, shape=2, doc="ω_v: K_v = m ω_v - D_fv (velocity loop)")
+    velocity_integral_time_s: tuple[float, ...] = param(
+        (7.5, 1.5), unit="s", lo=0.01, hi=1000.0, shape=2, doc="T_iv: K_iv = K_v / T_iv")
+    velocity_integral_limit_frac: float = param(
+        0.35, lo=0.0, hi=1.0, doc="|K_iv x_iv| <= frac · n T_max (total thrust)")
+    attitude_bandwidth_rad_s: tuple[float, ...] = param(
+        (7.0, 3.0), unit="rad/s", lo=0.01, hi=100.0, shape=2, doc="ω_att: K_att = ω_att")
+    rate_bandwidth_rad_s: tuple[float, ...] = param(
+        (13.0, 7.5), unit="rad/s", lo=0.1, hi=500.0, shape=2,
+        doc="ω_w: K_w = J ω_w - D_tw, capped at rate_motor_limit / τ_m")
+    rate_motor_limit: float = param(
+        1.0, lo=0.05, hi=10.0, doc="ω_w τ_m at most this (phase margin ≥ 45° against the motor lag)")
+    rate_integral_time_s: tuple[float, ...] = param(
+        (1.0, 2.0), unit="s", lo=0.01, hi=1000.0, shape=2, doc="T_iw: K_iw = K_w / T_iw")
+    rate_integral_limit_frac: tuple[float, ...] = param(
+        (0.2, 0.5), lo=0.0, hi=1.0, shape=2, doc="|K_iw x_iw| <= frac · torque authority of the axis")
+    position_predictor_rad_s: tuple[float, ...] = param(
+        (5.0, 5.0), unit="rad/s", lo=0.0, hi=1e4, shape=2, doc="K_pred of the velocity predictor")
+    position_disturbance_time_s: tuple[float, ...] = param(
+        (0.004166666666666667, 1.0), unit="s", lo=1e-5, hi=1e6, shape=2,
+        doc="τ_d: Γ_d,pos = m² K_pred / τ_d (the disturbance estimate's time constant)")
+    position_effectiveness_time_s: float = param(
+        0.20796423100200953, unit="s", lo=1e-5, hi=1e6,
+        doc="τ_λ: Γ_λ,pos = K_pred,D n / (τ_λ g²) (the collective effectiveness' time constant)")
+    attitude_predictor_rad_s: tuple[float, ...] = param(
+        (40.0, 40.0), unit="rad/s", lo=0.0, hi=1e4, shape=2, doc="K_pred of the body-rate predictor")
+    attitude_disturbance_time_s: tuple[float, ...] = param(
+        (125.0, 180.0), unit="s", lo=1e-5, hi=1e7, shape=2, doc="τ_d: Γ_d,att,i = J_ii² K_pred / τ_d")
+    attitude_effectiveness_time_s: float = param(
+        0.012952789474173604, unit="s", lo=1e-6, hi=1e6,
+        doc="τ_λ: Γ_λ,att = K_pred / (τ_λ Σ_i |J⁻¹ W_M,i|² s_h²) (the per-rotor effectiveness' time constant)")
+    position_disturbance_bound_frac: float = param(
+        0.4, lo=0.0, hi=2.0, doc="|θ̂_d,pos| <= frac · n T_max")
+    attitude_disturbance_bound_frac: float = param(
+        0.25, lo=0.0, hi=2.0, doc="|θ̂_d,att| <= frac · the smaller roll/pitch torque authority")
+
+
+@dataclass(frozen=True, kw_only=True)
 class ControllerConfig:
     """Everything the controller needs besides the vehicle."""
 
+    targets: GainTargets = param(default_factory=GainTargets, doc="targets of the gain derivation")
     position: PositionGains = param(default_factory=PositionGains, doc="outer loop")
     attitude: AttitudeGains = param(default_factory=AttitudeGains, doc="attitude and rate loops")
     adaptive: AdaptiveConfig = param(default_factory=AdaptiveConfig, doc="P-MRAC")
