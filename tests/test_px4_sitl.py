@@ -62,10 +62,11 @@ def _free_udp_port() -> int:
 
 
 def _gains(tmp_path: Path) -> Path:
+    """The default controller with softened attitude gains (every other gain derived as by default)."""
     text = (ROOT / "configs" / "controllers" / "default.toml").read_text()
-    for key, value in PX4_DDS_GAINS.items():
-        text, n = re.subn(rf"(?m)^{key} = \[[^\]]*\]", f"{key} = {value}", text, count=1)
-        assert n == 1, key
+    lines = "".join(f"{key} = {value}\n" for key, value in PX4_DDS_GAINS.items())
+    text, n = re.subn(r"(?m)^\[attitude\][^\n]*\n", lambda m: m.group(0) + lines, text, count=1)
+    assert n == 1
     path = tmp_path / "px4_dds_gains.toml"
     path.write_text(text)
     return path

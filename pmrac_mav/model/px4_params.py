@@ -151,6 +151,7 @@ def vehicle_from_params(params: dict[str, float], *, mass_kg: float, inertia_kg_
         spin = 1 if km > 0 else -1
         out.rotors.append((x, y, spin, f"CA_ROTOR{i}_PX/PY, spin from the sign of CA_ROTOR{i}_KM "
                                        f"({'CCW' if spin > 0 else 'CW'})"))
+    _sih_geometry(p, out, file)
     if max(pzs) - min(pzs) > 0.05:
         raise ParamsError(file, f"rotor heights CA_ROTORi_PZ differ by {max(pzs) - min(pzs):.3g} m: "
                                 "only coplanar rotors are supported", key="CA_ROTOR0_PZ")
@@ -234,6 +235,44 @@ def vehicle_from_params(params: dict[str, float], *, mass_kg: float, inertia_kg_
     else:
         v["drag_rot_n_m_s_rad"], src["drag_rot_n_m_s_rad"] = [0.0] * 3, "assumption: no damping (no SIH_KDW)"
     return out
+
+
+#: SIH_VEHICLE_TYPE values whose moments sih.cpp computes from SIH_L_ROLL / SIH_L_PITCH and the rotor pattern.
+SIH_MULTIROTOR_TYPES = {0: 4, 4: 6}   # quadcopter, hexacopter -> rotor count
+
+
+def _sih_geometry(p: dict, out: Imported, file) -> None:
+    """On SIH, the plant's arms are ``SIH_L_PITCH`` (x) and ``SIH_L_ROLL`` (y) times the unit rotor pattern.
+
+    PX4's SIH airframes (10040_sihsim_quadx, 10044_sihsim_hex) give ``CA_ROTORi_PX/PY`` of unit
+    radius (the allocator only needs the pattern) while sih.cpp computes the moments as
+    ``L_ROLL T_max (±u_i ...)`` and ``L_PITCH T_max (...)``: the plant's rotor ``i`` sits at
+    ``(PX_i L_PITCH, PY_i L_ROLL)``.  Without ``SIH_VEHICLE_TYPE`` the CA positions are metres.
+    """
+    typ = p.get("SIH_VEHICLE_TYPE")
+    if typ is None or "SIH_L_ROLL" not in p or "SIH_L_PITCH" not in p:
+        return
+    typ = int(typ)
+    if typ not in SIH_MULTIROTOR_TYPES:
+        raise ParamsError(file, f"SIH_VEHICLE_TYPE = {typ} is not a SIH multirotor (0 quadcopter, 4 hexacopter)",
+                          key="SIH_VEHICLE_TYPE")
+    if SIH_MULTIROTOR_TYPES[typ] != len(out.rotors):
+        raise ParamsError(file, f"SIH_VEHICLE_TYPE = {typ} simulates {SIH_MULTIROTOR_TYPES[typ]} rotors, "
+                                f"CA_ROTOR_COUNT = {len(out.rotors)}", key="CA_ROTOR_COUNT")
+    radius = [math.hypot(x, y) for x, y, _, _ in out.rotors]
+    lx, ly = p["SIH_L_PITCH"], p["SIH_L_ROLL"]
+    if all(abs(r - 1.0) < 0.02 for r in radius) or all(abs(r - math.sqrt(2.0)) < 0.02 for r in radius):
+        out.rotors[:] = [(x * lx, y * ly, s, f"CA_ROTOR{i}_PX x SIH_L_PITCH, CA_ROTOR{i}_PY x SIH_L_ROLL "
+                                             f"(the SIH plant), spin from the sign of CA_ROTOR{i}_KM")
+                         for i, (x, y, s, _) in enumerate(out.rotors)]
+        out.notes.append(f"SIH plant geometry: unit CA_ROTOR positions scaled by SIH_L_PITCH = {lx:g} m, "
+                         f"SIH_L_ROLL = {ly:g} m")
+        return
+    # metres already: on the quadcopter they must be the SIH arms
+    for i, (x, y, _, _) in enumerate(out.rotors):
+        if typ == 0 and (abs(abs(x) - lx) > 0.02 * lx or abs(abs(y) - ly) > 0.02 * ly):
+            raise ParamsError(file, f"CA_ROTOR{i} at ({x:g}, {y:g}) m disagrees with SIH_L_PITCH = {lx:g}, "
+                                    f"SIH_L_ROLL = {ly:g} (the simulated arms)", key=f"CA_ROTOR{i}_PX")
 
 
 def _num(x) -> str:
