@@ -9,13 +9,29 @@ import numpy as np
 
 from .schema import ConfigError, build, load_toml, param
 
+SUPPORTED_ROTOR_COUNTS = (4, 6, 8)
+"""Rotor counts a vehicle may have: quad, hexa, octo (coplanar, axes along z_b)."""
+COPLANAR_TOL_M = 0.01
+"""Largest spread of the rotors' ``z_m`` accepted as coplanar."""
+ROTOR_SPACING_MIN_M = 0.01
+"""Two rotors closer than this (in x, y) are one rotor entered twice."""
+CONTROL_RANK_TOL = 1e-6
+"""Smallest singular value of ``[1ᵀ; W_M]/|.|`` (thrust and three moments) that counts as controllable."""
+
 
 @dataclass(frozen=True, kw_only=True)
 class RotorConfig:
-    """One rotor, in PX4 quad-X order in the file (rotor 1 first)."""
+    """One rotor, in PX4 numbering in the file (rotor 1 first; PX4 ``CA_ROTORn``, n = index - 1).
+
+    The rotor axis is the body z axis (thrust along -z_b), so the height
+    ``z_m`` does not enter the input map (13) (``r × (0, 0, -T)`` has no
+    ``z`` term); it is kept for the record (``CA_ROTORn_PZ``) and all rotors
+    must share it (a coplanar vehicle).
+    """
 
     x_m: float = param(unit="m", lo=-5.0, hi=5.0, doc="rotor position, FRD x (forward)")
     y_m: float = param(unit="m", lo=-5.0, hi=5.0, doc="rotor position, FRD y (right)")
+    z_m: float = param(0.0, unit="m", lo=-5.0, hi=5.0, doc="rotor position, FRD z (down); equal for all rotors")
     spin: int = param(lo=-1, hi=1, doc="+1 CCW seen from above, -1 CW")
 
     def validate(self, file=None, prefix=""):
@@ -51,9 +67,31 @@ class VehicleConfig:
     source: str = param("", doc="where the numbers come from")
 
     def validate(self, file=None, prefix=""):
-        if len(self.rotors) != 4:
-            raise ConfigError(file, f"{prefix}.rotors" if prefix else "rotors",
-                              f"exactly 4 rotors (quad) are supported, got {len(self.rotors)}")
+        key = f"{prefix}.rotors" if prefix else "rotors"
+        n = len(self.rotors)
+        if n not in SUPPORTED_ROTOR_COUNTS:
+            raise ConfigError(file, key, f"{n} rotors: supported are "
+                              + ", ".join(str(k) for k in SUPPORTED_ROTOR_COUNTS) + " (quad, hexa, octo)")
+        z = [r.z_m for r in self.rotors]
+        if max(z) - min(z) > COPLANAR_TOL_M:
+            raise ConfigError(file, key, f"rotors are not coplanar: z_m spans {min(z):g}..{max(z):g} m "
+                              f"(only coplanar rotors with axes along z_b are modelled)")
+        xy = self.rotor_xy_m
+        for i in range(n):
+            for j in range(i):
+                if np.hypot(*(xy[i] - xy[j])) < ROTOR_SPACING_MIN_M:
+                    raise ConfigError(file, key, f"rotors {j + 1} and {i + 1} are at the same position "
+                                      f"({xy[i][0]:g}, {xy[i][1]:g}) m (coaxial rotors are not modelled)")
+        spins = [r.spin for r in self.rotors]
+        if sum(spins) != 0:
+            raise ConfigError(file, key, f"{spins.count(1)} CCW and {spins.count(-1)} CW rotors: yaw needs "
+                              "as many of each")
+        # thrust and the three moments must be independently controllable: [1ᵀ; W_M] of rank 4
+        B4 = np.vstack([np.ones(n), -xy[:, 1], xy[:, 0], np.asarray(spins, dtype=float) * self.kappa_m])
+        sv = np.linalg.svd(B4 / np.abs(B4).max(axis=1, keepdims=True).clip(1e-12), compute_uv=False)
+        if sv[-1] < CONTROL_RANK_TOL:
+            raise ConfigError(file, key, "rotor geometry cannot produce thrust, roll, pitch and yaw "
+                              "independently ([1ᵀ; W_M] has rank < 4)")
         J = self.inertia
         if np.any(np.linalg.eigvalsh(J) <= 0.0):
             raise ConfigError(file, "inertia_products_kg_m2", "inertia matrix is not positive definite")
