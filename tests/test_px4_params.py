@@ -95,6 +95,7 @@ def test_real_vehicle_without_sih_uses_the_hover_throttle(tmp_path, capsys):
     ({"MPC_THR_HOVER": ("0.8", 9)}, "MPC_THR_HOVER = 0.8 gives"),
     ({"CA_ROTOR3_PZ": ("0.2", 9)}, "only coplanar"),
     ({"SIH_VEHICLE_TYPE": (4, 6)}, "simulates 6 rotors"),
+    ({"SIH_VEHICLE_TYPE": (2, 6)}, "is not a SIH multirotor"),
 ])
 def test_inconsistent_parameters_are_one_line_errors(tmp_path, capsys, change, needle):
     src = write_params(tmp_path / "bad.params", {**SIH_QUAD, **change})
@@ -121,3 +122,35 @@ def test_missing_and_malformed_inputs(tmp_path, capsys):
     assert "no such file" in capsys.readouterr().err
     assert main(["vehicle", "from-px4", str(src), "--mass", "-1", "--inertia", "1", "1", "1"]) == 2
     assert "--mass must be > 0" in capsys.readouterr().err
+
+
+def test_hexa_and_octo_files(tmp_path):
+    """CA_ROTOR_COUNT 6 (PX4's SIH hexacopter 10044_sihsim_hex) and 8 (airframe 8001_octo_x, metres)."""
+    hexa = {k: v for k, v in SIH_QUAD.items() if not k.startswith("CA_ROTOR")}
+    hexa.update({"CA_ROTOR_COUNT": (6, 6), "SIH_VEHICLE_TYPE": (4, 6), "SIH_MASS": ("1.2", 9),
+                 "MPC_THR_HOVER": ("0.4", 9)})
+    pat = [(0.866, 0.5, 0.05), (0, 1, -0.05), (-0.866, 0.5, 0.05), (-0.866, -0.5, -0.05), (0, -1, 0.05),
+           (0.866, -0.5, -0.05)]
+    for i, (x, y, km) in enumerate(pat):
+        hexa.update({f"CA_ROTOR{i}_PX": (str(x), 9), f"CA_ROTOR{i}_PY": (str(y), 9), f"CA_ROTOR{i}_KM": (str(km), 9)})
+    src = write_params(tmp_path / "hex.params", hexa)
+    imp = vehicle_from_params(read_params(src), mass_kg=1.2, inertia_kg_m2=(0.025, 0.025, 0.03), file=src)
+    assert len(imp.rotors) == 6
+    assert imp.rotors[0][:3] == pytest.approx((0.866 * 0.2, 0.5 * 0.2, 1))
+    out = tmp_path / "hex.toml"
+    out.write_text(to_toml(imp, str(src)))
+    v = vehicle_from_dict(load_toml(out))
+    assert v.n_rotors == 6 and v.spins.sum() == 0
+    octo = {k: v for k, v in SIH_QUAD.items() if not k.startswith(("CA_ROTOR", "SIH_"))}
+    octo.update({"CA_ROTOR_COUNT": (8, 6), "MPC_THR_HOVER": ("0.3", 9)})
+    import math
+    for i in range(8):
+        a = math.radians(22.5 + 45 * i)
+        octo.update({f"CA_ROTOR{i}_PX": (f"{0.3 * math.cos(a):.6f}", 9), f"CA_ROTOR{i}_PY": (f"{0.3 * math.sin(a):.6f}", 9),
+                     f"CA_ROTOR{i}_KM": (("0.05" if i % 2 else "-0.05"), 9)})
+    src = write_params(tmp_path / "octo.params", octo)
+    imp = vehicle_from_params(read_params(src), mass_kg=2.5, inertia_kg_m2=(0.05, 0.05, 0.09), file=src,
+                              motor_tau_s=0.04)
+    out.write_text(to_toml(imp, str(src)))
+    v = vehicle_from_dict(load_toml(out))
+    assert v.n_rotors == 8 and v.thrust_max_n == pytest.approx(2.5 * 9.80665 / (8 * 0.3))

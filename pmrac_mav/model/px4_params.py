@@ -11,7 +11,7 @@ src/modules/simulation/simulator_sih/sih_params.c):
 
 - ``CA_AIRFRAME`` (must be 0, multirotor, when present), ``CA_ROTOR_COUNT``;
 - per rotor ``i = 0 .. n-1``: ``CA_ROTORi_PX``, ``_PY`` (m, FRD, from the centre of
-  gravity; rotor ``i`` is the file's rotor ``i + 1``), ``_PZ`` (only checked: coplanar),
+  gravity; rotor ``i`` is the file's rotor ``i + 1``), ``_PZ`` (m; equal for all rotors: coplanar),
   ``_AX``, ``_AY``, ``_AZ`` (thrust axis; must be -z: no tilted rotors), ``_KM``
   (torque = KM · thrust, positive for a CCW rotor: the spin and ``kappa_m``);
 - ``SIH_*`` when present (the simulated vehicle's truth): ``SIH_T_MAX`` (N),
@@ -36,13 +36,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from ..config.schema import ConfigError
+from ..config.vehicle import COPLANAR_TOL_M, SUPPORTED_ROTOR_COUNTS
 from ..core.constants import G
 
 #: Relative mismatch of MPC_THR_HOVER against m g / (n T_max) that is an error.
 HOVER_TOLERANCE = 0.25
 #: Relative mismatch of a given mass / inertia against SIH_MASS / SIH_I** that is an error.
 SIH_TOLERANCE = 0.05
-SUPPORTED_ROTOR_COUNTS = (4, 6, 8)
 
 
 class ParamsError(ConfigError):
@@ -99,6 +99,7 @@ class Imported:
     values: dict = field(default_factory=dict)      # key -> value
     sources: dict = field(default_factory=dict)     # key -> comment
     rotors: list = field(default_factory=list)      # (x, y, spin, comment)
+    z_m: list = field(default_factory=list)         # CA_ROTORi_PZ (m), equal for all rotors
     notes: list = field(default_factory=list)
 
 
@@ -149,10 +150,11 @@ def vehicle_from_params(params: dict[str, float], *, mass_kg: float, inertia_kg_
             raise ParamsError(file, f"CA_ROTOR{i}_KM = 0: the spin direction is unknown", key=f"CA_ROTOR{i}_KM")
         kms.append(abs(km))
         spin = 1 if km > 0 else -1
-        out.rotors.append((x, y, spin, f"CA_ROTOR{i}_PX/PY, spin from the sign of CA_ROTOR{i}_KM "
+        out.rotors.append((x, y, spin, f"CA_ROTOR{i}_PX/PY/PZ, spin from the sign of CA_ROTOR{i}_KM "
                                        f"({'CCW' if spin > 0 else 'CW'})"))
+    out.z_m = list(pzs)
     _sih_geometry(p, out, file)
-    if max(pzs) - min(pzs) > 0.05:
+    if max(pzs) - min(pzs) > COPLANAR_TOL_M:
         raise ParamsError(file, f"rotor heights CA_ROTORi_PZ differ by {max(pzs) - min(pzs):.3g} m: "
                                 "only coplanar rotors are supported", key="CA_ROTOR0_PZ")
     if max(kms) - min(kms) > 1e-6 * max(kms):
@@ -295,5 +297,5 @@ def to_toml(imp: Imported, origin: str) -> str:
         lines.append(f"# note: {note}")
     for i, (x, y, spin, why) in enumerate(imp.rotors):
         lines += ["", f"[[rotors]]   # {i + 1} (PX4 CA_ROTOR{i}): {why}",
-                  f"x_m = {_num(x)}", f"y_m = {_num(y)}", f"spin = {spin}"]
+                  f"x_m = {_num(x)}", f"y_m = {_num(y)}", f"z_m = {_num(imp.z_m[i])}", f"spin = {spin}"]
     return "\n".join(lines) + "\n"
