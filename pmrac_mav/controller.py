@@ -26,6 +26,7 @@ from .config.vehicle import VehicleConfig
 from .core import layout as L
 from .core.step import inner_step, outer_step
 from .model import effectiveness as eff
+from .model.gains import quiet_estimator
 from .model.gains import resolve as resolve_gains
 
 
@@ -153,6 +154,13 @@ def _build_parameters(vehicle: VehicleConfig, config: ControllerConfig, architec
     put(L.P_G_AP_POS, p.gamma_theta_ap)
     put(L.P_G_D_POS, p.gamma_theta_d)
     put(L.P_G_L_POS, p.gamma_lambda)
+    # the quiet horizontal disturbance estimator (off by default; docs/GAINS.md)
+    k_q, g_q, e_q, hold_q, off_q = quiet_estimator(vehicle, config.targets)
+    put(L.P_KPRED_POS_Q, k_q)
+    put(L.P_G_D_POS_Q, g_q)
+    put(L.P_FAST_E, e_q)
+    put(L.P_FAST_HOLD, hold_q)
+    put(L.P_FAST_OFF_TAU, off_q)
     put(L.P_AP_MAX_ATT, a.theta_ap_max)
     put(L.P_D_MAX_ATT, a.theta_d_max)
     put(L.P_AP_MAX_POS, p.theta_ap_max)

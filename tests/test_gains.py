@@ -123,3 +123,33 @@ def test_gains_command(capsys):
     assert main(["gains", "no_such_vehicle"]) == 2
     err = capsys.readouterr().err
     assert err.startswith("pmrac-mav: error:") and err.count("\n") == 1
+
+
+def test_low_chatter_controller_meets_the_chatter_bar_and_switches_on_a_wind_step(vehicle):
+    """controllers/low_chatter.toml: hover thrust-command std at most 1.5x the baseline's (default
+    noise); a 3 m/s wind step hands f_c to the fast estimate within 50 ms."""
+    from pmrac_mav.config.controller import load_controller_config
+    from pmrac_mav.controller import Controller
+    from pmrac_mav.core import layout as L
+
+    cfg = load_controller_config("low_chatter")
+    sc = load_scenario("hover")
+    std = {a: result_json(simulate(sc, a, cfg, duration_s=10.0))["thrust_cmd_std_n"]
+           for a in ("baseline", "unified", "hierarchical")}
+    assert max(std["unified"], std["hierarchical"]) <= 1.5 * std["baseline"], std
+    assert Controller(vehicle, ControllerConfig()).P[L.P_FAST_E] == 0.0   # default: the fast estimate only
+    ctrl = Controller(vehicle, cfg, "hierarchical")
+    assert ctrl.P[L.P_FAST_E] == pytest.approx(0.06)
+    # by hand: still hover (no noise), then the velocity shows a 3 m/s² push East (a 3 N wind step)
+    ctrl.start_in_hover(vehicle.mass_kg * 9.80665 / 4)
+    ctrl.set_reference((0.0, 0.0, -2.0))
+    q, w = (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0)
+    t, weights = 0.0, []
+    for k in range(150):
+        t = k * 0.01
+        ve = 3.0 * max(0.0, t - 1.0)
+        ctrl.step(t, (0.0, 0.5 * ve * max(0.0, t - 1.0), -2.0), (0.0, ve, 0.0), q, w)
+        weights.append(ctrl.S[L.S_FAST_W])
+    assert max(weights[:100]) == 0.0                    # quiet in a still hover
+    first = next(i for i, x in enumerate(weights) if x == 1.0)
+    assert 100 < first <= 105                           # the fast estimate within 50 ms of the push

@@ -164,6 +164,19 @@ class GainTargets:
     attitude_effectiveness_time_s: float = param(
         0.012952789474173604, unit="s", lo=1e-6, hi=1e6,
         doc="τ_λ: Γ_λ,att = K_pred / (τ_λ Σ_i |J⁻¹ W_M,i|² s_h²) (the per-rotor effectiveness' time constant)")
+    quiet_predictor_rad_s: float = param(
+        0.0, unit="rad/s", lo=0.0, hi=1e4,
+        doc="K_pred of a quiet horizontal disturbance estimator used in f_c while the fast one's error is "
+            "sensor noise (0: off, the fast estimate always)")
+    quiet_disturbance_time_s: float = param(
+        0.08, unit="s", lo=1e-4, hi=1e4, doc="its τ_d: Γ_q = m² K_pred,q / τ_d")
+    velocity_noise_m_s: float = param(
+        0.01, unit="m/s", lo=1e-5, hi=10.0, doc="the velocity measurement's noise (1 sigma), for the switch")
+    fast_trigger_sigmas: float = param(
+        6.0, lo=1.0, hi=100.0, doc="the fast estimate takes over when |e_NE| > this many velocity-noise sigmas")
+    fast_hold_s: float = param(0.5, unit="s", lo=0.0, hi=100.0, doc="… and keeps f_c this long after the trigger")
+    fast_release_s: float = param(0.1, unit="s", lo=0.0, hi=100.0,
+                                  doc="time constant of the hand-back to the quiet estimate")
     position_disturbance_bound_frac: float = param(
         0.4, lo=0.0, hi=2.0, doc="|θ̂_d,pos| <= frac · n T_max")
     attitude_disturbance_bound_frac: float = param(

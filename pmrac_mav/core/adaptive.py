@@ -17,7 +17,10 @@ effectiveness estimate is saturated to ``[λ_min, λ_max]`` in rotor space.
 Beyond the thesis (docs/ADAPTIVE_EDGES.md): the thrust-channel λ̂ law learns
 from the vertical predictor error only (``P_LAM_HORIZ``), and θ̂_d,pos,D
 leaks to zero (``P_D_LEAK_D``), so that the collective (mass-ambiguous)
-effectiveness, the per-rotor pattern and the disturbance stay apart; the
+effectiveness, the per-rotor pattern and the disturbance stay apart; an optional
+quiet horizontal disturbance estimator runs beside the thesis' one and is what
+``f_c`` uses while the fast predictor's error is sensor noise (docs/GAINS.md,
+off by default); the
 gains in ``P`` are already normalised to the vehicle by
 :func:`pmrac_mav.controller.build_parameters`.
 """
@@ -31,12 +34,13 @@ from .constants import G
 from .mathk import cross3, mat3T_vec, mat3_vec, mat34T_vec, mat34_vec, mat4T_vec, mat4_vec
 from .layout import (
     P_AP_MAX_ATT, P_AP_MAX_POS, P_BL, P_BLINV, P_D_MAX_ATT, P_D_MAX_POS, P_DFV, P_DM, P_DTW,
-    P_D_LEAK_D, P_DZ_ATT, P_DZ_POS, P_EMOD, P_F2D, P_G_AP_ATT, P_G_AP_POS, P_G_D_ATT, P_G_D_POS,
+    P_D_LEAK_D, P_DZ_ATT, P_DZ_POS, P_FAST_E, P_FAST_HOLD, P_FAST_OFF_TAU, P_G_D_POS_Q, P_KPRED_POS_Q, P_EMOD, P_F2D, P_G_AP_ATT, P_G_AP_POS, P_G_D_ATT, P_G_D_POS,
     P_G_L_ATT, P_G_L_POS, P_J, P_JINV, P_LAM_HORIZ, P_KPRED_ATT, P_KPRED_POS, P_LMAX, P_LMIN, P_MASS,
     P_MM_HI, P_MM_LO, P_PROJ_EPS, P_SIGMA, P_UMR, P_VM, P_WM,
     PARAM_FULL, PARAM_SYMMETRIC,
-    S_E_ATT, S_E_POS, S_LAM_ATT, S_LAM_POS, S_LMM_FULL, S_LMM_SYM, S_LTT, S_N_PREV,
-    S_TH_AP_ATT, S_TH_AP_POS, S_TH_D_ATT, S_TH_D_POS, S_V_HAT, S_V_PREV, S_W_HAT, S_W_PREV,
+    S_E_ATT, S_E_POS, S_FAST_T, S_FAST_W, S_LAM_ATT, S_LAM_POS, S_LMM_FULL, S_LMM_SYM, S_LTT, S_N_PREV,
+    S_TH_AP_ATT, S_TH_AP_POS, S_TH_D_ATT, S_TH_D_POS, S_TH_D_POS_Q, S_V_HAT, S_V_HAT_Q, S_V_PREV, S_W_HAT,
+    S_W_PREV,
 )
 
 
@@ -347,6 +351,66 @@ def combine_hierarchical(S, P, param):
 
 # ---------------------------------------------------------- position (3.6, NED)
 @kernel
+def quiet_estimator(S, P, F0, F1, vx, vy, dt):
+    """The quiet horizontal disturbance estimator, beside the thesis' one (docs/GAINS.md).
+
+    The same predictor and law (``θ̂' = Γ_q Proj(e_q / m)``) with its own ``K_pred,q``, ``Γ_q``,
+    state ``v̂_q`` and estimate ``θ̂_d,q`` (N, E): ``F0``, ``F1`` are the forcing without any
+    disturbance estimate.  A damped estimator of lower bandwidth: in hover its output carries a
+    fraction of the fast one's sensor noise.  Off (held at the fast estimate) when ``P_FAST_E = 0``.
+    """
+    if P[P_FAST_E] <= 0.0:
+        S[S_TH_D_POS_Q] = S[S_TH_D_POS]
+        S[S_TH_D_POS_Q + 1] = S[S_TH_D_POS + 1]
+        return
+    m = P[P_MASS]
+    k = P[P_KPRED_POS_Q]
+    g = P[P_G_D_POS_Q]
+    fq = (F0 + S[S_TH_D_POS_Q] / m, F1 + S[S_TH_D_POS_Q + 1] / m)
+    xs = (vx, vy)
+    for i in range(2):
+        xp = S[S_V_PREV + i]
+        if k > 1e-9 and dt > 0.0:
+            a = math.exp(-k * dt)
+            S[S_V_HAT_Q + i] = (a * S[S_V_HAT_Q + i] + (1.0 - a) * (xp + fq[i] / k)
+                                + (xs[i] - xp) * (1.0 - (1.0 - a) / (k * dt)))
+        else:
+            S[S_V_HAT_Q + i] += dt * fq[i]
+    t0 = S[S_TH_D_POS_Q] + dt * g * (vx - S[S_V_HAT_Q]) / m
+    t1 = S[S_TH_D_POS_Q + 1] + dt * g * (vy - S[S_V_HAT_Q + 1]) / m
+    n = math.sqrt(t0 * t0 + t1 * t1)
+    if n > P[P_D_MAX_POS]:
+        t0 *= P[P_D_MAX_POS] / n
+        t1 *= P[P_D_MAX_POS] / n
+    S[S_TH_D_POS_Q] = t0
+    S[S_TH_D_POS_Q + 1] = t1
+
+
+@kernel
+def select_estimate(S, P, dt):
+    """Weight ``S_FAST_W`` of the fast horizontal estimate in ``f_c`` (the rest: the quiet one).
+
+    1 at once when the fast predictor's horizontal error exceeds ``P_FAST_E`` (a disturbance
+    the sensor noise does not explain: a gust, a wind step, a fault), and for ``P_FAST_HOLD``
+    seconds after; then back towards 0 with the time constant ``P_FAST_OFF_TAU``.
+    """
+    thr = P[P_FAST_E]
+    if thr <= 0.0:
+        S[S_FAST_W] = 1.0
+        return
+    e0 = S[S_E_POS]
+    e1 = S[S_E_POS + 1]
+    if e0 * e0 + e1 * e1 > thr * thr:
+        S[S_FAST_T] = P[P_FAST_HOLD]
+    if S[S_FAST_T] > 0.0:
+        S[S_FAST_W] = 1.0
+        S[S_FAST_T] = max(S[S_FAST_T] - dt, 0.0)
+    else:
+        tau = P[P_FAST_OFF_TAU]
+        S[S_FAST_W] *= math.exp(-dt / tau) if tau > 0.0 else 0.0
+
+
+@kernel
 def position_predictor(S, P, unified, vx, vy, vz, dt, adapt):
     """Position predictor and laws in NED (DESIGN §5.2; thesis 3.6 resolved in NED).
 
@@ -367,6 +431,8 @@ def position_predictor(S, P, unified, vx, vy, vz, dt, adapt):
     """
     if not adapt:
         predictor_reset(S, S_V_HAT, S_E_POS, vx, vy, vz)
+        S[S_V_HAT_Q] = vx
+        S[S_V_HAT_Q + 1] = vy
         return
     m = P[P_MASS]
     # forcing over the interval, from the velocity at its start (S_V_PREV)
@@ -380,7 +446,9 @@ def position_predictor(S, P, unified, vx, vy, vz, dt, adapt):
     F0 = (f0 + v0 * S[S_TH_AP_POS] + S[S_TH_D_POS] - P[P_DFV] * v0) / m
     F1 = (f1 + v1 * S[S_TH_AP_POS + 1] + S[S_TH_D_POS + 1] - P[P_DFV + 1] * v1) / m
     F2 = (f2 + v2 * S[S_TH_AP_POS + 2] + S[S_TH_D_POS + 2] - P[P_DFV + 2] * v2) / m + G
+    quiet_estimator(S, P, F0 - S[S_TH_D_POS] / m, F1 - S[S_TH_D_POS + 1] / m, vx, vy, dt)
     en = predictor_error(S, P, S_V_HAT, S_V_PREV, P_KPRED_POS, S_E_POS, F0, F1, F2, vx, vy, vz, dt)
+    select_estimate(S, P, dt)
     if en <= P[P_DZ_POS]:
         return
     b0 = S[S_E_POS] / m

@@ -84,6 +84,11 @@ P_ALLOC_LMIN = _p("alloc_lam_min", 1)  # floor of λ̂ seen by the allocator (es
 P_CANCEL_W = _p("cancel_w", 1)         # rad/s, bandwidth of the disturbance cancellation in f_c (0 = unfiltered)
 P_LAM_HORIZ = _p("lam_horiz", 1)       # weight of the horizontal predictor error in the thrust-channel λ̂ law
 P_D_LEAK_D = _p("d_leak_d", 1)         # 1/s, leakage of θ̂_d,pos,D towards 0
+P_KPRED_POS_Q = _p("kpred_pos_q", 1)   # 1/s, K_pred of the quiet horizontal disturbance estimator
+P_G_D_POS_Q = _p("g_d_pos_q", 1)       # its Γ_d (N, E)
+P_FAST_E = _p("fast_e", 1)             # m/s, |e_pos,NE| above which f_c takes the fast estimate (0: always)
+P_FAST_HOLD = _p("fast_hold", 1)       # s, the fast estimate stays in f_c this long after the last trigger
+P_FAST_OFF_TAU = _p("fast_off_tau", 1) # s, time constant of the hand-back to the quiet estimate
 P_SIZE = _p.size
 
 ARCH_BASELINE, ARCH_UNIFIED, ARCH_HIERARCHICAL = 0, 1, 2
@@ -139,6 +144,10 @@ S_TILT_LIMITED = _s("tilt_limited", 1)  # 1 if the last outer step clipped f_c b
 S_THD_POS_F = _s("th_d_pos_f", 3)     # N, low-pass of θ̂_d,pos used in f_c
 S_LAM_ALLOC = _s("lam_alloc", 8)       # λ̂_att, λ̂_pos floored for the allocator (scratch)
 S_ALLOC_STATIC = _s("alloc_static", 1) # count of inner steps allocated with the static mixer (infeasible Λ̂⁻¹ demand)
+S_V_HAT_Q = _s("v_hat_q", 2)           # m/s, quiet predictor of the horizontal velocity (N, E)
+S_TH_D_POS_Q = _s("th_d_pos_q", 2)     # N, quiet horizontal disturbance estimate (N, E)
+S_FAST_T = _s("fast_t", 1)             # s, time left with the fast estimate in f_c
+S_FAST_W = _s("fast_w", 1)             # weight of the fast estimate in f_c (1 fast, 0 quiet)
 S_SIZE = _s.size
 
 # ----------------------------------------------------------------- reference

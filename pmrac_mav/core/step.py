@@ -16,11 +16,12 @@ from .adaptive import attitude_predictor, position_predictor, combine_hierarchic
 from .allocation import allocate, sherman_morrison_setup, thrust_to_command
 from .baseline import attitude_loop, desired_attitude, limit_force, position_loop, rate_loop
 from .layout import (
-    ARCH_BASELINE, ARCH_HIERARCHICAL, ARCH_UNIFIED, P_ALLOC_LMIN, P_ARCH, P_CANCEL_W, P_DT_MAX, P_DT_MIN, P_FMAX, P_PARAM,
+    ARCH_BASELINE, ARCH_HIERARCHICAL, ARCH_UNIFIED, P_ALLOC_LMIN, P_ARCH, P_CANCEL_W, P_DT_MAX, P_DT_MIN, P_FAST_E,
+    P_FMAX, P_PARAM,
     P_TAU_M, P_THR_FAC, P_TMAX, PARAM_DIAGONAL, REF_YAW,
     S_ALLOC_STATIC, S_ARMED, S_CMD, S_FC, S_FC_BL, S_FROZEN, S_LAM_ALLOC, S_LAM_ATT, S_LAM_HAT, S_LAM_POS, S_LANDED, S_NACC,
     S_NACC_T, S_N_PREV, S_REF, S_REJECTED, S_SATURATED, S_SAVG, S_SLAG, S_T_INNER, S_T_OUTER, S_TAU,
-    S_TC, S_TH_AP_ATT, S_TH_AP_POS, S_TH_D_ATT, S_TH_D_POS, S_THD_POS_F, S_U, S_V_PREV, S_W_PREV, S_XIV, S_XIW,
+    S_TC, S_TH_AP_ATT, S_TH_AP_POS, S_TH_D_ATT, S_TH_D_POS, S_TH_D_POS_Q, S_THD_POS_F, S_FAST_W, S_U, S_V_PREV, S_W_PREV, S_XIV, S_XIW,
 )
 from .mathk import clamp, quat_body_z
 
@@ -67,13 +68,18 @@ def cancel_filter(S, P, dt, reset):
     passes θ̂_d through unchanged.
     """
     w = P[P_CANCEL_W]
+    # horizontally the fast estimate weighted with the quiet one (adaptive.select_estimate)
+    fw = S[S_FAST_W] if P[P_FAST_E] > 0.0 else 1.0
+    src0 = fw * S[S_TH_D_POS] + (1.0 - fw) * S[S_TH_D_POS_Q]
+    src1 = fw * S[S_TH_D_POS + 1] + (1.0 - fw) * S[S_TH_D_POS_Q + 1]
+    src = (src0, src1, S[S_TH_D_POS + 2])
     if w <= 0.0 or reset:
         for j in range(3):
-            S[S_THD_POS_F + j] = S[S_TH_D_POS + j]
+            S[S_THD_POS_F + j] = src[j]
         return
     a = math.exp(-w * dt)
     for j in range(3):
-        S[S_THD_POS_F + j] = a * S[S_THD_POS_F + j] + (1.0 - a) * S[S_TH_D_POS + j]
+        S[S_THD_POS_F + j] = a * S[S_THD_POS_F + j] + (1.0 - a) * src[j]
 
 
 @kernel

@@ -161,6 +161,21 @@ def _derive(vehicle: VehicleConfig, t: GainTargets) -> dict[str, tuple[object, s
     }
 
 
+def quiet_estimator(vehicle: VehicleConfig, t: GainTargets) -> tuple[float, float, float, float, float]:
+    """``(K_pred,q, Γ_q, e_trigger, hold, release)`` of the quiet horizontal disturbance estimator.
+
+    ``Γ_q = m² K_pred,q / τ_q`` (as the fast one); the fast estimate enters ``f_c`` when the fast
+    predictor's horizontal error exceeds ``e_trigger = k σ_v`` (its innovation in hover is about
+    1.5 σ_v per axis, so k = 6 is rarely reached by noise alone).  ``K_pred,q = 0``: off (zeros).
+    """
+    k = t.quiet_predictor_rad_s
+    if k <= 0.0:
+        return 0.0, 0.0, 0.0, 0.0, 0.0
+    m = vehicle.mass_kg
+    return (float(k), float(m * m * k / t.quiet_disturbance_time_s), float(t.fast_trigger_sigmas * t.velocity_noise_m_s),
+            float(t.fast_hold_s), float(t.fast_release_s))
+
+
 def _get(cfg, key: str):
     obj = cfg
     for part in key.split("."):
