@@ -49,6 +49,9 @@ def cmd_gains(args) -> int:
                 "rate_bandwidth_rad_s", "rate_bandwidth_x_tau_m", "disturbance_estimator_frequency_rad_s",
                 "disturbance_estimator_damping", "disturbance_time_constant_s", "disturbance_estimate_noise_n"):
         print(f"  {key:<40} {_fmt(f[key])}")
+    if f["quiet_disturbance_estimator"]:
+        print(f"  {'quiet_disturbance_estimator':<40} " + ", ".join(f"{k} {_fmt(v)}" for k, v in
+                                                                   f["quiet_disturbance_estimator"].items()))
     for note in f["notes"]:
         print(f"  note: {note}")
     return 0

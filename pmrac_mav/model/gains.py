@@ -263,6 +263,12 @@ def figures(vehicle: VehicleConfig, config: ControllerConfig, velocity_noise_m_s
                      "near the forward-Euler limit")
     if np.any(ww > 0.1 * 2 * math.pi * inner_hz):
         notes.append(f"rate bandwidth above a tenth of the inner loop rate ({inner_hz:g} Hz)")
+    k_q, g_q, e_q, hold_q, off_q = quiet_estimator(vehicle, c.targets)
+    quiet = None
+    if k_q > 0.0:
+        w_q = math.sqrt(g_q) / m
+        quiet = {"k_pred_1_s": k_q, "gamma": round(g_q, 6), "frequency_rad_s": round(w_q, 6),
+                 "damping": round(k_q / (2.0 * w_q), 6), "trigger_m_s": e_q, "hold_s": hold_q, "release_s": off_q}
     hover = m * G / (vehicle.n_rotors * vehicle.thrust_max_n)
     r = lambda a: [float(round(x, 6)) for x in np.asarray(a, dtype=float)]  # noqa: E731
     return {
@@ -272,6 +278,7 @@ def figures(vehicle: VehicleConfig, config: ControllerConfig, velocity_noise_m_s
         "rate_bandwidth_rad_s": r(ww), "rate_bandwidth_x_tau_m": r(ww * vehicle.motor_tau_s),
         "disturbance_estimator_frequency_rad_s": r(we), "disturbance_estimator_damping": r(ze),
         "disturbance_time_constant_s": r(td), "disturbance_estimate_noise_n": r(noise),
+        "quiet_disturbance_estimator": quiet,
         "velocity_noise_m_s": velocity_noise_m_s, "outer_hz": outer_hz, "inner_hz": inner_hz,
         "notes": notes,
     }
