@@ -144,6 +144,7 @@ class FakePx4:
         self.sensor_times: list[int] = []
         self.fields: list[int] = []
         self.gps_at: list[int] = []
+        self.vision: list[tuple] = []        # (sample number, x, y, z, estimator_type, frame, x variance)
         self.state_n = 0
         self.error: BaseException | None = None
         self.thread = threading.Thread(target=self._run, daemon=True)
@@ -191,6 +192,9 @@ class FakePx4:
                         self._vd = m.vd / 100.0
                     elif kind == "HIL_STATE_QUATERNION":
                         self.state_n += 1
+                    elif kind == "ODOMETRY":
+                        self.vision.append((len(self.sensor_times), m.x, m.y, m.z, m.estimator_type, m.frame_id,
+                                            m.pose_covariance[0]))
                     elif kind == "HIL_SENSOR":
                         self.sensor_times.append(m.time_usec)
                         self.fields.append(m.fields_updated)
@@ -383,6 +387,65 @@ def test_same_answers_same_flight(tmp_path):
         assert sim.summary()["unanswered_boot_samples"] == 2
         logs.append(log.read_text())
     assert logs[0] == logs[1] and len(logs[0].splitlines()) == 76
+
+
+def test_vision_odometry_encoding_and_stream(tmp_path):
+    """The external-vision option: ODOMETRY position fixes PX4's simulator_mavlink publishes as
+    vehicle_visual_odometry (estimator type VISION, NED, variance = the noise), after the sample's
+    HIL_SENSOR (so PX4 stamps them with that sample's time), every ``vision_every`` samples, near the
+    truth; and the EKF2 parameters that go with it."""
+    s = HilSensors(HilNoise(vision_pos_m=0.02), np.random.default_rng(1))
+    fix = s.vision_odometry(8000, (1.0, -2.0, -3.0))
+    (m,) = _decode_all(HilCodec().odometry(fix))
+    assert m.get_type() == "ODOMETRY" and m.time_usec == 8000
+    assert m.estimator_type == M.MAV_ESTIMATOR_TYPE_VISION and m.frame_id == M.MAV_FRAME_LOCAL_NED
+    assert (m.x, m.y, m.z) == pytest.approx((1.0, -2.0, -3.0), abs=0.1) and (m.x, m.y, m.z) != (1.0, -2.0, -3.0)
+    assert m.pose_covariance[0] == m.pose_covariance[6] == m.pose_covariance[11] == pytest.approx(4e-4)
+    assert all(math.isnan(v) for v in (*m.q, m.vx, m.rollspeed))          # position only
+    assert HilSensors(HilNoise.perfect()).vision_odometry(0, (1.0, 2.0, 3.0))["x"] == 1.0
+    with pytest.raises(ValueError, match="vision_pos_m"):
+        HilNoise(vision_pos_m=-1.0)
+    with pytest.raises(ValueError, match="vision odometry"):
+        HilOptions(vision_every=-1)
+    # on the wire: one fix every 5 samples, in the same write right after that sample's HIL_SENSOR
+    sc = load_scenario(_scenario_file(tmp_path))
+    sim = from_scenario(sc, options=HilOptions(port=0, speed=None, duration_s=0.4, boot_wait_s=0.5, inject_url=None,
+                                               timeline_start="boot", vision_every=af.VISION_EVERY))
+    fake = FakePx4(sim.listen(), silent=2).start()
+    sim.run()
+    fake.thread.join(10)
+    assert fake.error is None
+    assert [v[0] for v in fake.vision] == list(range(1, 101, 5))
+    assert all(v[4] == M.MAV_ESTIMATOR_TYPE_VISION and v[5] == M.MAV_FRAME_LOCAL_NED for v in fake.vision)
+    assert max(abs(v[1]) + abs(v[2]) for v in fake.vision) < 0.1        # near the take-off point
+    # EKF2 set-ups: PX4 defaults, noise floors matched to the plant, motion capture
+    assert af.estimator_params("gps") == {}
+    n = HilNoise()
+    assert af.estimator_params("gps-matched", n) == {"EKF2_GPS_P_NOISE": n.gps_h_white_m,
+                                                     "EKF2_GPS_V_NOISE": n.gps_vel_m_s,
+                                                     "EKF2_BARO_NOISE": n.baro_alt_m}
+    vis = af.estimator_params("vision", n)
+    assert vis["EKF2_GPS_CTRL"] == 0 and vis["EKF2_EV_CTRL"] == 3 and vis["EKF2_HGT_REF"] == 3
+    assert vis["EKF2_EVP_NOISE"] == n.vision_pos_m
+    assert af.px4_env(VEHICLE, vis)["PX4_PARAM_EKF2_EV_CTRL"] == "3"
+    assert "param set-default EKF2_GPS_CTRL 0" in af.airframe_text(VEHICLE, vis)
+    with pytest.raises(ValueError, match="estimator source"):
+        af.estimator_params("lidar")
+
+
+def test_estimator_options_on_the_command_line(capsys):
+    assert main(["px4sim", "--print-airframe", "env", "--estimator", "vision"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert "PX4_PARAM_EKF2_GPS_CTRL=0" in out and "PX4_PARAM_CA_ROTOR_COUNT=4" in out
+    assert main(["px4sim", "--print-airframe", "file", "--estimator", "gps-matched"]) == 0
+    assert "param set-default EKF2_GPS_P_NOISE 0.05" in capsys.readouterr().out
+    with pytest.raises(SystemExit) as exc:
+        main(["px4sim", "--print-airframe", "env", "--estimator", "lidar"])
+    assert exc.value.code == 2
+    capsys.readouterr()
+    assert main(["fly", "hover", "--px4-estimator", "vision"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--px4-estimator is for --autopilot px4" in err[0]
 
 
 def test_hold_last_steps_on_the_wall_clock_when_px4_answers_at_a_lower_rate(tmp_path):

@@ -677,6 +677,8 @@ def cmd_fly(args) -> int:
         return _fly_px4(args)
     if args.autopilot != "sitl":
         raise ValueError(f"--autopilot must be sitl or px4, got {args.autopilot!r}")
+    if args.px4_estimator is not None:
+        raise ValueError("--px4-estimator is for --autopilot px4 (PX4's EKF2 on this project's plant)")
     try:
         res = fly(args.scenario, controller=args.controller, lockstep=not args.realtime, log_dir=args.log_dir,
                   duration_s=args.duration, seed=args.seed, perfect_sensors=args.perfect_sensors,
@@ -705,7 +707,8 @@ def _fly_px4(args) -> int:
 
     sc = load_scenario(find_scenario(args.scenario))
     try:
-        res = fly_px4(sc, seed=args.seed, hover_s=args.duration, say=_say("fly", args.quiet or args.json))
+        res = fly_px4(sc, seed=args.seed, hover_s=args.duration, estimator=args.px4_estimator or "gps",
+                      say=_say("fly", args.quiet or args.json))
     except (HilError, OSError) as exc:
         return _fail("fly", exc)
     if args.json:
@@ -743,6 +746,12 @@ def _add_fly(sub) -> None:
                    help="sitl (default: the bundled PX4-like SITL and the companion) or px4 (real PX4 SITL from "
                         "PX4_SITL_DIR on this project's plant: PX4's own controllers, or with --output "
                         "actuators-dds|rates-mavlink the companion through PX4; MICROXRCE_AGENT for DDS)")
+    from sitl.px4_hil.defaults import ESTIMATOR_SOURCES
+
+    p.add_argument("--px4-estimator", choices=ESTIMATOR_SOURCES, metavar="SOURCE",
+                   help="--autopilot px4: what PX4's EKF2 fuses for position: gps (default, PX4's EKF2 defaults), "
+                        "gps-matched (EKF2's GPS/baro noise floors set to the plant's sensors) or vision (the plant "
+                        "sends motion-capture position fixes, GPS fusion off)")
     _add_signing(p)
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")

@@ -148,7 +148,8 @@ def fly_px4_companion(scenario_path, *, output: str, controller: str = "hierarch
                       duration_s: float | None = None, seed: int | None = None, log_dir=None,
                       perfect_sensors: bool = False, speed: float = 1.0, px4_dir=None, agent_path=None,
                       inject_url: str | None = None, wall_timeout_s: float | None = None,
-                      ready_timeout_s: float = READY_TIMEOUT_S, run_args: tuple = (), say=None) -> dict:
+                      ready_timeout_s: float = READY_TIMEOUT_S, run_args: tuple = (), estimator: str = "gps",
+                      say=None) -> dict:
     """Fly ``scenario_path`` with the companion through real PX4 on the plant; the summary dict.
 
     Raises ``ValueError`` / ``ConfigError`` on bad input, :class:`Px4FlyError`
@@ -160,7 +161,7 @@ def fly_px4_companion(scenario_path, *, output: str, controller: str = "hierarch
     from ..resources import find_scenario
     from .fly import flight_span
     from sitl.dds_px4 import Px4NotAvailable, agent_binary
-    from sitl.px4_hil.airframe import px4_env
+    from sitl.px4_hil.airframe import ESTIMATOR_SOURCES, VISION_EVERY, estimator_params, px4_env
     from sitl.px4_hil.defaults import DEFAULT_INJECT_URL
     from sitl.px4_hil.flight import simulator_thread
     from sitl.px4_hil.px4 import Px4Process, find_px4
@@ -174,6 +175,8 @@ def fly_px4_companion(scenario_path, *, output: str, controller: str = "hierarch
     if perfect_sensors:
         raise ValueError("--perfect-sensors: PX4's EKF2 does not pass its preflight checks on noise-free sensors "
                          "('heading estimate not stable'); not on --autopilot px4")
+    if estimator not in ESTIMATOR_SOURCES:
+        raise ValueError(f"--px4-estimator must be one of {', '.join(ESTIMATOR_SOURCES)}, got {estimator!r}")
     if not (math.isfinite(speed) and 0.05 <= speed <= 2.0):
         raise ValueError(f"speed must be in [0.05, 2] x real time, got {speed!r}")
     path = find_scenario(scenario_path)
@@ -202,7 +205,7 @@ def fly_px4_companion(scenario_path, *, output: str, controller: str = "hierarch
     opt = HilOptions(port=4560 + instance, speed=speed, log_path=str(truth),
                      inject_url=inject_url if inject_url is not None else DEFAULT_INJECT_URL,
                      timeline_start="arm", timeline_delay_s=climb, connect_timeout_s=ready_timeout_s,
-                     hold_last=output == "actuators-dds")
+                     hold_last=output == "actuators-dds", vision_every=VISION_EVERY if estimator == "vision" else 0)
     sim = from_scenario(sc, seed=seed, noise=noise, options=opt, log=lambda text: say(f"plant: {text}"))
     sim.listen()                                    # HilError: port in use (nothing started yet)
     agent_port = free_udp_port()
@@ -210,7 +213,7 @@ def fly_px4_companion(scenario_path, *, output: str, controller: str = "hierarch
     for k in list(env):
         if k.startswith("PX4_PARAM_") or k in ("PX4_SIMULATOR", "PX4_SIM_MODEL", "PX4_SYS_AUTOSTART"):
             del env[k]
-    px4_vars = px4_env(sc.vehicle)
+    px4_vars = px4_env(sc.vehicle, estimator_params(estimator, noise))
     px4_vars.update({"PX4_UXRCE_DDS_PORT": str(agent_port), "PX4_UXRCE_DDS_NS": "", "ROS_DOMAIN_ID": str(domain),
                      "PX4_PARAM_UXRCE_DDS_PTCFG": "1"})
     px4 = Px4Process(build, instance=instance, env=px4_vars, log_path=str(out / "px4.log"),
@@ -286,7 +289,9 @@ def fly_px4_companion(scenario_path, *, output: str, controller: str = "hierarch
     summary = {**summarise_px4(sc, truth, comp_log, scen_s, climb, cst, simsum, controller=controller), **summary}
     summary.update({"px4_build": str(build), "px4_instance": instance, "px4_exit_status": px4_rc,
                     "dds_domain": domain if output == "actuators-dds" else None,
-                    "sensors": "HIL noise, GPS white noise (no drift)",
+                    "sensors": "HIL noise, GPS white noise (no drift)"
+                               + (", external-vision position 50 Hz" if estimator == "vision" else ""),
+                    "px4_estimator": estimator,
                     "log_dir": None if tmp is not None else str(out)})
     if tmp is not None:
         tmp.cleanup()
@@ -412,6 +417,9 @@ def summarise_px4(sc, truth_path: Path, comp_log: Path, scen_s: float, climb_s: 
     out["plant_lockstep_realtime_factor"] = simsum.get("lockstep_realtime_factor")
     out["px4_answer_latency_ms_p50"] = simsum.get("answer_latency_ms_p50")
     out["px4_answer_latency_ms_p99"] = simsum.get("answer_latency_ms_p99")
+    out["plant_late_samples"] = simsum.get("late_samples")
+    out["plant_pace_late_max_ms"] = simsum.get("pace_late_max_ms")
+    out["plant_held_samples"] = simsum.get("held_samples")
     out["plant_injections"] = simsum.get("injections")
     out["events_applied"] = simsum.get("events_applied")
     return out
@@ -434,7 +442,8 @@ def fly_px4_command(args) -> int:
         say = (lambda text: None) if quiet else (lambda text: print(f"fly: {text}", file=sys.stderr, flush=True))
         res = fly_px4_companion(args.scenario, output=args.output, controller=args.controller,
                                 duration_s=args.duration, seed=args.seed, log_dir=args.log_dir,
-                                perfect_sensors=bool(getattr(args, "perfect_sensors", False)), say=say)
+                                perfect_sensors=bool(getattr(args, "perfect_sensors", False)),
+                                estimator=getattr(args, "px4_estimator", None) or "gps", say=say)
     except (ValueError, ConfigError) as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr, flush=True)
         return 2

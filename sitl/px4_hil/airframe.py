@@ -35,6 +35,8 @@ import numpy as np
 
 from pmrac_mav.model.effectiveness import thrust_to_command
 
+from .defaults import ESTIMATOR_SOURCES
+
 G = 9.80665
 AIRFRAME_ID = 22100
 AIRFRAME_NAME = "none_pmrac_quadx"
@@ -72,6 +74,39 @@ def px4_params(vehicle) -> dict:
     return p
 
 
+VISION_EVERY = 5
+"""External-vision fixes every 5 samples (50 Hz, a motion-capture rate EKF2's 100 Hz filter takes)."""
+
+
+def estimator_params(source: str, noise=None) -> dict:
+    """EKF2 parameters a user sets for the plant's position sources (``noise``: the plant's
+    :class:`~.sensors.HilNoise`, default the standard one).
+
+    - ``gps``: PX4's defaults (GPS position noise floor ``EKF2_GPS_P_NOISE`` 0.5 m, barometer
+      ``EKF2_BARO_NOISE`` 3.5 m, GPS height reference), only ``EKF2_GPS_DELAY = 0``.
+    - ``gps-matched``: the same sources with EKF2's noise floors set to what the plant's GPS and
+      barometer actually have (white GPS noise; an RTK-grade receiver).
+    - ``vision``: a motion-capture set-up: the plant sends ``ODOMETRY`` position fixes
+      (:data:`VISION_EVERY`), EKF2 fuses them for horizontal and vertical position
+      (``EKF2_EV_CTRL = 3``, height reference vision), GPS fusion off (``EKF2_GPS_CTRL = 0``;
+      with GPS on EKF2 floors the vision variance at ``EKF2_GPS_P_NOISE``), heading from the
+      magnetometer as before.
+    """
+    from .sensors import HilNoise
+
+    n = noise if noise is not None else HilNoise()
+    if source == "gps":
+        return {}
+    if source == "gps-matched":
+        return {"EKF2_GPS_P_NOISE": round(max(0.01, n.gps_h_white_m), 4),
+                "EKF2_GPS_V_NOISE": round(max(0.01, n.gps_vel_m_s), 4),
+                "EKF2_BARO_NOISE": round(max(0.01, n.baro_alt_m), 4)}
+    if source == "vision":
+        return {"EKF2_GPS_CTRL": 0, "EKF2_EV_CTRL": 3, "EKF2_HGT_REF": 3, "EKF2_EV_DELAY": 0.0,
+                "EKF2_EVP_NOISE": round(max(0.01, n.vision_pos_m), 4)}
+    raise ValueError(f"estimator source must be one of {', '.join(ESTIMATOR_SOURCES)}, got {source!r}")
+
+
 def _fmt(v) -> str:
     if isinstance(v, int):
         return str(v)
@@ -79,15 +114,17 @@ def _fmt(v) -> str:
     return s
 
 
-def px4_env(vehicle) -> dict:
-    """Environment for PX4 SITL on the plant: model ``none_iris`` + ``PX4_PARAM_*`` overrides."""
+def px4_env(vehicle, extra: dict | None = None) -> dict:
+    """Environment for PX4 SITL on the plant: model ``none_iris`` + ``PX4_PARAM_*`` overrides
+    (``extra``: more PX4 parameters, e.g. :func:`estimator_params`)."""
     env = {"PX4_SIM_MODEL": BASE_MODEL}
-    env.update({f"PX4_PARAM_{k}": _fmt(v) for k, v in px4_params(vehicle).items()})
+    env.update({f"PX4_PARAM_{k}": _fmt(v) for k, v in {**px4_params(vehicle), **(extra or {})}.items()})
     return env
 
 
-def airframe_text(vehicle) -> str:
-    """A PX4 SITL airframe file for the vehicle (drop it into ``etc/init.d-posix/airframes``)."""
+def airframe_text(vehicle, extra: dict | None = None) -> str:
+    """A PX4 SITL airframe file for the vehicle (drop it into ``etc/init.d-posix/airframes``);
+    ``extra``: more parameters (e.g. :func:`estimator_params`)."""
     lines = [
         "#!/bin/sh",
         "#",
@@ -102,7 +139,7 @@ def airframe_text(vehicle) -> str:
         ". ${R}etc/init.d/rc.mc_defaults",
         "",
     ]
-    lines += [f"param set-default {k} {_fmt(v)}" for k, v in px4_params(vehicle).items()]
+    lines += [f"param set-default {k} {_fmt(v)}" for k, v in {**px4_params(vehicle), **(extra or {})}.items()]
     return "\n".join(lines) + "\n"
 
 

@@ -13,7 +13,7 @@ import signal
 import sys
 from pathlib import Path
 
-from .defaults import DEFAULT_INJECT_URL, DEFAULT_PORT
+from .defaults import DEFAULT_INJECT_URL, DEFAULT_PORT, ESTIMATOR_SOURCES
 
 EXIT_OK, EXIT_FAIL, EXIT_USAGE = 0, 1, 2
 BUNDLED_VEHICLE = "px4_sih_quadx.toml"
@@ -90,7 +90,7 @@ def cmd_px4sim(args) -> int:
         if args.print_airframe:
             from pmrac_mav.config.vehicle import load_vehicle
 
-            from .airframe import airframe_text, px4_env
+            from .airframe import airframe_text, estimator_params, px4_env
 
             if args.vehicle:
                 veh = load_vehicle(args.vehicle)
@@ -100,11 +100,12 @@ def cmd_px4sim(args) -> int:
                 import pmrac_mav
 
                 veh = load_vehicle(Path(pmrac_mav.__file__).resolve().parent / "data" / "vehicles" / BUNDLED_VEHICLE)
+            extra = estimator_params(args.estimator)
             if args.print_airframe == "env":
-                for k, v in px4_env(veh).items():
+                for k, v in px4_env(veh, extra).items():
                     print(f"{k}={v}")
             else:
-                sys.stdout.write(airframe_text(veh))
+                sys.stdout.write(airframe_text(veh, extra))
             return EXIT_OK
         if not args.scenario:
             return _err("--scenario FILE is required", EXIT_USAGE)
@@ -128,6 +129,7 @@ def cmd_px4sim(args) -> int:
 
 
 def _serve(args, speed, say) -> int:
+    from .airframe import VISION_EVERY
     from .simulator import HilOptions, from_scenario
 
     sc, veh, rmap, noise = _load(args)
@@ -135,7 +137,8 @@ def _serve(args, speed, say) -> int:
     opt = HilOptions(port=args.px4_port, speed=speed, duration_s=args.duration or 0.0, log_path=args.log,
                      inject_url=None if args.no_inject else args.inject_url, timeline_start=args.timeline_start,
                      timeline_delay_s=delay, connect_timeout_s=args.connect_timeout,
-                     answer_timeout_s=args.answer_timeout, first_answer_timeout_s=args.first_answer_timeout)
+                     answer_timeout_s=args.answer_timeout, first_answer_timeout_s=args.first_answer_timeout,
+                     vision_every=VISION_EVERY if args.estimator == "vision" else 0)
     sim = from_scenario(sc, vehicle=veh, seed=args.seed, noise=noise, rotor_map=rmap, options=opt, log=say)
     port = sim.listen()
     say(f"listening on 127.0.0.1:{port} for PX4 (vehicle {veh.name}, rotor map PX4->vehicle "
@@ -163,7 +166,8 @@ def _with_px4(args, speed, say) -> int:
     res = fly_px4(sc, vehicle=veh, speed=speed, hover_s=args.duration, noise=noise, seed=args.seed,
                   log_path=args.log, px4_log_path=args.px4_log, px4_workdir=args.px4_workdir,
                   inject_url=None if args.no_inject else args.inject_url,
-                  timeline_delay_s=args.timeline_delay, connect_timeout_s=args.connect_timeout, say=say)
+                  timeline_delay_s=args.timeline_delay, connect_timeout_s=args.connect_timeout,
+                  estimator=args.estimator, say=say)
     if args.json:
         print(json.dumps(res, default=str), flush=True)
     else:
@@ -219,6 +223,11 @@ def add_subcommand(subparsers) -> None:
                    help="1-sigma of the GPS's slowly wandering error, horizontal per axis and vertical (m; "
                         "default 0.25 0.4, Gauss-Markov with 30 s correlation time; 0 0: white noise only)")
     p.add_argument("--gps-rate", type=float, metavar="HZ", help="HIL_GPS rate (default 10; 250/HZ must be whole)")
+    p.add_argument("--estimator", choices=ESTIMATOR_SOURCES, default="gps",
+                   help="what PX4's EKF2 fuses for position: gps (PX4's defaults), gps-matched (EKF2's GPS/baro "
+                        "noise floors set to the plant's), vision (the plant also sends ODOMETRY position fixes "
+                        "at 50 Hz, a motion-capture set-up; GPS fusion off). --print-airframe and --with-px4 "
+                        "add the EKF2 parameters; a hand-started PX4 needs them too")
     p.add_argument("--airframe", metavar="FILE", help="PX4 airframe file PX4 runs with: the rotor map PX4 output "
                    "-> vehicle rotor is read from its CA_ROTORn_PX/PY/KM (default: the vehicle's own order)")
     p.add_argument("--inject-url", default=DEFAULT_INJECT_URL, metavar="URL",

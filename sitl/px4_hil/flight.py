@@ -19,7 +19,7 @@ import time
 
 import numpy as np
 
-from .airframe import px4_env
+from .airframe import VISION_EVERY, estimator_params, px4_env
 from .px4 import Px4Link, Px4Process, ekf2_summary, find_px4, free_instance
 from .simulator import HilError, HilOptions, from_scenario
 
@@ -57,9 +57,12 @@ def simulator_thread(sim, errors: list) -> threading.Thread:
 def fly_px4(scenario, *, vehicle=None, px4_dir=None, speed: float | None = None, hover_s: float | None = None,
             settle_s: float = DEFAULT_SETTLE_S, noise=None, seed: int | None = None, log_path: str | None = None,
             px4_log_path: str | None = None, px4_workdir: str | None = None, inject_url: str | None = None,
-            timeline_delay_s: float | None = None, connect_timeout_s: float = 60.0, say=None) -> dict:
-    """Fly ``scenario`` with PX4's own controllers on the plant; a summary dict (see module docstring)."""
+            timeline_delay_s: float | None = None, connect_timeout_s: float = 60.0, estimator: str = "gps",
+            say=None) -> dict:
+    """Fly ``scenario`` with PX4's own controllers on the plant; a summary dict (see module docstring).
+    ``estimator``: what EKF2 fuses for position (:func:`~.airframe.estimator_params`)."""
     say = say or (lambda text: None)
+    est_params = estimator_params(estimator, noise)     # ValueError: unknown source
     build = find_px4(px4_dir)
     veh = vehicle if vehicle is not None else scenario.vehicle
     alt = _hover_alt(scenario)
@@ -68,10 +71,11 @@ def fly_px4(scenario, *, vehicle=None, px4_dir=None, speed: float | None = None,
     hover = float(hover_s) if hover_s is not None else float(scenario.duration_s)
     instance = free_instance()
     opt = HilOptions(port=4560 + instance, speed=speed, log_path=log_path, inject_url=inject_url,
-                     timeline_start="arm", timeline_delay_s=delay, connect_timeout_s=connect_timeout_s)
+                     timeline_start="arm", timeline_delay_s=delay, connect_timeout_s=connect_timeout_s,
+                     vision_every=VISION_EVERY if estimator == "vision" else 0)
     sim = from_scenario(scenario, vehicle=veh, seed=seed, noise=noise, options=opt, log=say)
     sim.listen()
-    env = px4_env(veh)
+    env = px4_env(veh, est_params)
     env["PX4_PARAM_MIS_TAKEOFF_ALT"] = f"{alt:g}"
     px4 = Px4Process(build, instance=instance, env=env, log_path=px4_log_path, workdir=px4_workdir)
     errors: list = []

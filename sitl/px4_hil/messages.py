@@ -3,7 +3,7 @@
 PX4's ``simulator_mavlink`` ignores the sender ids; the simulator's frames
 carry system 1, component 51 and a sequence number that advances per frame.
 
-:class:`HilCodec` packs ``HIL_SENSOR`` / ``HIL_GPS`` / ``HIL_STATE_QUATERNION``
+:class:`HilCodec` packs ``HIL_SENSOR`` / ``HIL_GPS`` / ``HIL_STATE_QUATERNION`` / ``ODOMETRY``
 and splits PX4's TCP byte stream into messages. A TCP stream has no datagram
 boundaries, so frames are parsed incrementally (pymavlink's parser in robust
 mode): garbage and frames with a bad CRC are counted in ``bad_frames`` and
@@ -47,6 +47,9 @@ class HilCodec:
 
     def hil_state_quaternion(self, fields: dict) -> bytes:
         return self.pack(M.MAVLink_hil_state_quaternion_message(**fields))
+
+    def odometry(self, fields: dict) -> bytes:
+        return self.pack(M.MAVLink_odometry_message(**fields))
 
     def hil_actuator_controls(self, time_usec: int, controls, mode: int, flags: int) -> bytes:
         """(For fake autopilots in tests, and for symmetry.)"""

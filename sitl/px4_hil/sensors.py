@@ -53,6 +53,8 @@ FIELDS_BARO = 0x1A00      # abs_pressure | pressure_alt | temperature
 FIELDS_IMU = FIELDS_ACCEL | FIELDS_GYRO
 
 GPS_FIX_3D = 3
+VISION_FRAME_LOCAL_NED = 1        # MAV_FRAME_LOCAL_NED
+VISION_ESTIMATOR_TYPE = 2         # MAV_ESTIMATOR_TYPE_VISION: PX4 publishes vehicle_visual_odometry (EKF2 fuses it)
 COG_UNKNOWN = 65535
 GPS_UTC_EPOCH_US = 1_767_225_600_000_000
 """HIL_GPS time_usec (UTC) at simulated t = 0: 2026-01-01T00:00:00Z (fixed, so runs repeat)."""
@@ -111,10 +113,11 @@ class HilNoise:
     baro_every: int = 5              # 50 Hz
     gps_every: int = 25              # 10 Hz
     satellites: int = 10
+    vision_pos_m: float = 0.01       # external-vision / motion-capture position, per axis
 
     def __post_init__(self):
         for name in ("accel_m_s2", "gyro_rad_s", "mag_gauss", "baro_alt_m", "gps_h_drift_m", "gps_v_drift_m",
-                     "gps_h_white_m", "gps_v_white_m", "gps_vel_m_s"):
+                     "gps_h_white_m", "gps_v_white_m", "gps_vel_m_s", "vision_pos_m"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0.0):
                 raise ValueError(f"sensor noise {name} must be finite and >= 0, got {v!r}")
@@ -132,7 +135,7 @@ class HilNoise:
     def perfect(cls) -> "HilNoise":
         """No noise at all (rates unchanged)."""
         return cls(accel_m_s2=0.0, gyro_rad_s=0.0, mag_gauss=0.0, baro_alt_m=0.0, gps_h_drift_m=0.0,
-                   gps_v_drift_m=0.0, gps_h_white_m=0.0, gps_v_white_m=0.0, gps_vel_m_s=0.0)
+                   gps_v_drift_m=0.0, gps_h_white_m=0.0, gps_v_white_m=0.0, gps_vel_m_s=0.0, vision_pos_m=0.0)
 
     @property
     def eph_cm(self) -> int:
@@ -220,6 +223,24 @@ class HilSensors:
             eph=n.eph_cm, epv=n.epv_cm, vel=min(int(round(speed * 100.0)), 65534),
             vn=_i16(v[0] * 100.0), ve=_i16(v[1] * 100.0), vd=_i16(v[2] * 100.0), cog=cog,
             satellites_visible=n.satellites, id=0, yaw=0)
+
+    # ----------------------------------------------------------------- ODOMETRY (external vision)
+    def vision_odometry(self, t_us: int, pos_ned) -> dict:
+        """``ODOMETRY`` fields of an external-vision / motion-capture position fix: NED position of
+        the truth frame (the plant's origin) + white noise, attitude and velocity not measured (NaN),
+        its variance in ``pose_covariance``. PX4's ``simulator_mavlink`` publishes it as
+        ``vehicle_visual_odometry`` stamped on arrival (in lockstep: this sample's time)."""
+        sd = self.noise.vision_pos_m
+        p = np.asarray(pos_ned, dtype=float) + sd * self.rng.standard_normal(3)
+        nan = float("nan")
+        cov = [nan] * 21
+        var = max(sd, 1e-3) ** 2
+        cov[0] = cov[6] = cov[11] = var          # x, y, z variances (row-major upper triangle)
+        return dict(time_usec=int(t_us), frame_id=VISION_FRAME_LOCAL_NED, child_frame_id=VISION_FRAME_LOCAL_NED,
+                    x=float(p[0]), y=float(p[1]), z=float(p[2]), q=[nan, nan, nan, nan],
+                    vx=nan, vy=nan, vz=nan, rollspeed=nan, pitchspeed=nan, yawspeed=nan,
+                    pose_covariance=cov, velocity_covariance=[nan] * 21, reset_counter=0,
+                    estimator_type=VISION_ESTIMATOR_TYPE, quality=100)
 
     # ----------------------------------------------------------------- HIL_STATE_QUATERNION
     @staticmethod

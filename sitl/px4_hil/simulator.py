@@ -4,8 +4,10 @@ One iteration per 4 ms of simulated time (sample ``k``, plant time
 ``t = k·4 ms``, PX4 time ``time_usec = 4000·(k + 1)`` µs):
 
 1. the scenario timeline and the injection port act on the plant at ``t``;
-2. ``HIL_SENSOR`` (always), ``HIL_GPS`` (every ``gps_every`` samples) and
-   ``HIL_STATE_QUATERNION`` (every ``state_every``) go out in one write;
+2. ``HIL_SENSOR`` (always), ``HIL_GPS`` (every ``gps_every`` samples),
+   optionally ``ODOMETRY`` (an external-vision position fix, every
+   ``vision_every``) and ``HIL_STATE_QUATERNION`` (every ``state_every``) go
+   out in one write;
 3. the simulator waits for PX4's ``HIL_ACTUATOR_CONTROLS`` with
    ``time_usec >= `` the sample's (older ones update the command but do not
    release the step). PX4 does not answer the first samples while it boots:
@@ -75,6 +77,9 @@ from .sensors import SAMPLE_PERIOD_US, HilNoise, HilSensors
 
 BOOT_WAIT_S = 0.005
 HOLD_MIN_WAIT_S = 0.0005
+PACE_LATE_S = 0.02
+"""Paced runs: a sample sent more than this behind its wall-clock slot is counted as late (the
+simulator's process did not get the CPU: PX4's lockstep clock stood still meanwhile)."""
 DEFAULT_ANSWER_TIMEOUT_S = 10.0
 DEFAULT_FIRST_ANSWER_TIMEOUT_S = 120.0
 DEFAULT_CONNECT_TIMEOUT_S = 60.0
@@ -104,6 +109,7 @@ class HilOptions:
     timeline_start: str = "arm"                # "arm": first armed answer; "boot": t = 0
     timeline_delay_s: float = 0.0
     hold_last: bool = False                    # paced: step on the wall clock, PX4's last outputs held
+    vision_every: int = 0                      # >0: ODOMETRY (external vision position) every N samples
 
     def __post_init__(self):
         if not (isinstance(self.port, int) and 0 <= self.port <= 65535):   # 0: any free port (tests)
@@ -120,6 +126,8 @@ class HilOptions:
                 raise ValueError(f"{name} must be > 0, got {v!r}")
         if self.hold_last and self.speed is None:
             raise ValueError("holding PX4's last outputs needs a paced run (a speed), not a free-running one")
+        if not (isinstance(self.vision_every, int) and 0 <= self.vision_every <= 250):
+            raise ValueError(f"vision odometry every N samples: N must be 0 (off) .. 250, got {self.vision_every!r}")
         if self.timeline_start not in ("arm", "boot"):
             raise ValueError(f"timeline start must be 'arm' or 'boot', got {self.timeline_start!r}")
 
@@ -408,6 +416,7 @@ class HilSimulator:
         self.wait_s = 0.0          # wall time spent waiting for PX4's answers (lockstep phase)
         self._wall_answer = None   # wall time of PX4's last HIL_ACTUATOR_CONTROLS
         self.trace: list = []      # (t_s, N, E, D, armed) at LOG_RATE_HZ, truth
+        self.pace_late_max_s = 0.0 # paced runs: the largest lag of a sample behind its wall-clock slot
 
     # ------------------------------------------------------------------ helpers
     @property
@@ -522,12 +531,18 @@ class HilSimulator:
         frame = self.codec.hil_sensor(t_us, vals, fields)
         if self.sensors.gps_due(k):
             frame += self.codec.hil_gps(self.sensors.hil_gps(t, pos, vel))
+        if self.opt.vision_every and k % self.opt.vision_every == 0:   # after HIL_SENSOR: stamped with t_us
+            frame += self.codec.odometry(self.sensors.vision_odometry(t_us, pos))
         if k % self.opt.state_every == 0:
             frame += self.codec.hil_state_quaternion(self.sensors.hil_state(t_us, pos, vel, q, omega, acc))
         if self.opt.speed is not None and self.engaged:   # pacing: simulated time at `speed` x wall
             ahead = (t - self.k_engaged * SAMPLE_S) / self.opt.speed - (time.monotonic() - self.wall_engaged)
             if ahead > 0:
                 time.sleep(ahead)
+            elif -ahead > self.pace_late_max_s:          # behind the wall clock (this process starved)
+                self.pace_late_max_s = -ahead
+            if -ahead > PACE_LATE_S:
+                self.stats["late_samples"] += 1
         sent = time.monotonic()
         try:
             self._sock.sendall(frame)
@@ -704,6 +719,8 @@ class HilSimulator:
             "first_armed_s": self.first_armed_s,
             "stale_answers": int(self.stats["stale_answers"]),
             "held_samples": int(self.stats["held_samples"]),
+            "late_samples": int(self.stats["late_samples"]),
+            "pace_late_max_ms": round(self.pace_late_max_s * 1e3, 1) if self.opt.speed is not None else None,
             "malformed_frames": int(self.codec.bad_frames),
             "nonfinite_controls": int(self.stats["nonfinite_controls"]),
             "clamped_controls": int(self.stats["clamped_controls"]),
