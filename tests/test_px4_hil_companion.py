@@ -156,3 +156,20 @@ def test_px4_not_answering_times_out_and_ends_px4(tmp_path, monkeypatch):
     assert len(pids) == 1
     time.sleep(0.2)
     assert not _alive(pids[0])
+
+
+def test_attitude_gains_override_writes_a_valid_controller_file(tmp_path):
+    """``fly_px4_companion(attitude_gains=...)`` (comparisons with the softened gains an earlier
+    version flew over DDS): the written controller file loads and carries exactly those gains."""
+    from pmrac_mav.config.controller import load_controller_config
+    from pmrac_mav.runtime.fly_px4 import SOFT_ATTITUDE_GAINS, gains_config
+
+    cfg = load_controller_config(gains_config(None, tmp_path / "c.toml", SOFT_ATTITUDE_GAINS))
+    default = load_controller_config(None)
+    att = cfg.attitude
+    assert list(att.k_att) == [4.0, 4.0, 2.0] and list(att.kw) == [0.15] * 3 and list(att.kiw) == [0.10, 0.10, 0.08]
+    assert cfg.position == default.position                  # only the attitude gains change
+    with pytest.raises(ValueError, match="no 'k_att"):
+        bad = tmp_path / "bad.toml"
+        bad.write_text("[attitude]\n")
+        gains_config(bad, tmp_path / "c2.toml", SOFT_ATTITUDE_GAINS)

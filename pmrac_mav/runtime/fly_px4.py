@@ -42,10 +42,11 @@ GPS rather than the controller.
 
 Over DDS PX4's ``vehicle_odometry`` (100 Hz, the ``dds_topics.yaml`` limit)
 is the companion's attitude source, so its inner loop runs at about 100 Hz with
-~10 ms jittered sample spacing; the built-in attitude gains (tuned for a 500 Hz
-loop) oscillate there, so this path flies :data:`DDS_ATTITUDE_GAINS` (the same
-for every controller architecture, so a baseline and an adaptive flight stay
-comparable).
+8/12 ms jittered sample spacing and about 10 ms more loop delay than in-process;
+the companion flies its own gains (the scenario's controller file or the
+built-in defaults) on this path: they hold there, where softer attitude gains
+(:data:`SOFT_ATTITUDE_GAINS`, ``attitude_gains=``) limit-cycle in the tilted
+wind hover (README, "The companion through real PX4 on the plant").
 """
 
 from __future__ import annotations
@@ -74,8 +75,9 @@ LAND_WAIT_S = 30.0
 STOP_WAIT_S = 15.0
 POLL_S = 0.1
 FAULT_SETTLE_S = 5.0
-DDS_ATTITUDE_GAINS = {"k_att": "[4.0, 4.0, 2.0]", "kw": "[0.15, 0.15, 0.15]", "kiw": "[0.10, 0.10, 0.08]"}
-"""Attitude gains for PX4's DDS rates (vehicle_odometry 100 Hz, jittered 8/12 ms), see module docstring."""
+SOFT_ATTITUDE_GAINS = {"k_att": "[4.0, 4.0, 2.0]", "kw": "[0.15, 0.15, 0.15]", "kiw": "[0.10, 0.10, 0.08]"}
+"""Softened attitude gains an earlier version flew over DDS (for comparisons: ``attitude_gains=``): with
+them the attitude cascade limit-cycles at ~0.7 Hz in the 17-degree wind hover, in-process as on PX4."""
 DDS_INNER_HZ = 100.0
 RATES_INNER_HZ = 200.0
 
@@ -129,17 +131,17 @@ def _pick_instance(say) -> int:
         raise Px4FlyError(str(exc)) from None
 
 
-def dds_gains_config(base_path: Path | None, out: Path) -> Path:
-    """A controller config file: ``base_path`` (default: the built-in defaults file) with
-    :data:`DDS_ATTITUDE_GAINS`."""
+def gains_config(base_path: Path | None, out: Path, gains: dict) -> Path:
+    """A controller config file: ``base_path`` (default: the built-in defaults file) with the attitude
+    gains ``gains`` (``{"k_att": "[..]", ...}``, e.g. :data:`SOFT_ATTITUDE_GAINS`) put in."""
     from ..resources import find_controller
 
     base = Path(base_path) if base_path is not None else find_controller("default")
     text = base.read_text()
-    for key, value in DDS_ATTITUDE_GAINS.items():
+    for key, value in gains.items():
         text, n = re.subn(rf"(?m)^{key}\s*=\s*\[[^\]]*\]", f"{key} = {value}", text, count=1)
         if n != 1:
-            raise ValueError(f"controller config {base}: no '{key} = [...]' line to set for the DDS rates")
+            raise ValueError(f"controller config {base}: no '{key} = [...]' line to set")
     out.write_text(text)
     return out
 
@@ -149,7 +151,7 @@ def fly_px4_companion(scenario_path, *, output: str, controller: str = "hierarch
                       perfect_sensors: bool = False, speed: float = 1.0, px4_dir=None, agent_path=None,
                       inject_url: str | None = None, wall_timeout_s: float | None = None,
                       ready_timeout_s: float = READY_TIMEOUT_S, run_args: tuple = (), estimator: str = "gps",
-                      say=None) -> dict:
+                      attitude_gains: dict | None = None, say=None) -> dict:
     """Fly ``scenario_path`` with the companion through real PX4 on the plant; the summary dict.
 
     Raises ``ValueError`` / ``ConfigError`` on bad input, :class:`Px4FlyError`
@@ -238,10 +240,12 @@ def fly_px4_companion(scenario_path, *, output: str, controller: str = "hierarch
         _wait_ready(px4, sim, errors, agent_proc, ready_timeout_s)
         say("PX4 ready for take-off; starting the companion")
         if output == "actuators-dds":
-            link_args = ["--dds-domain", str(domain), "--inner-hz", f"{DDS_INNER_HZ:g}",
-                         "--config", str(dds_gains_config(_scenario_controller_file(sc), out / "controller_dds.toml"))]
+            link_args = ["--dds-domain", str(domain), "--inner-hz", f"{DDS_INNER_HZ:g}"]
         else:
             link_args = ["--connect", f"udpin:127.0.0.1:{px4.offboard_port}", "--inner-hz", f"{RATES_INNER_HZ:g}"]
+        if attitude_gains:
+            link_args += ["--config", str(gains_config(_scenario_controller_file(sc), out / "controller_gains.toml",
+                                                       attitude_gains))]
         c_args = [sys.executable, "-m", "pmrac_mav.cli", "run", "--output", output, *link_args,
                   "--scenario", str(path), "--controller", controller, "--arm", "--offboard",
                   "--flight-duration", repr(flight_s), "--log", str(comp_log), "--stats", str(comp_stats),
