@@ -448,6 +448,34 @@ def test_estimator_options_on_the_command_line(capsys):
     assert len(err) == 1 and "--px4-estimator is for --autopilot px4" in err[0]
 
 
+def test_a_starved_paced_simulator_slips_instead_of_flying_open_loop(tmp_path):
+    """The simulator's process losing the CPU for 0.3 s (a loaded machine) must not make it catch up by
+    stepping the missed samples back to back on PX4's stale outputs: the pacing clock slips, every
+    sample still waits for its answer, and the slip is reported."""
+    sc = load_scenario(_scenario_file(tmp_path))
+    sim = from_scenario(sc, options=HilOptions(port=0, speed=1.0, duration_s=1.0, boot_wait_s=0.5, inject_url=None,
+                                               timeline_start="boot", hold_last=True, answer_timeout_s=2.0))
+    step = sim.plant.step
+    calls = {"n": 0}
+
+    def starved_step(*a, **kw):
+        calls["n"] += 1
+        if calls["n"] == 100:
+            time.sleep(0.3)
+        return step(*a, **kw)
+
+    sim.plant.step = starved_step
+    fake = FakePx4(sim.listen(), silent=2).start()
+    t0 = time.monotonic()
+    sim.run()
+    fake.thread.join(10)
+    s = sim.summary()
+    assert time.monotonic() - t0 >= 1.25           # 1 s simulated + the 0.3 s the process was starved
+    assert s["held_samples"] <= 10, s              # no burst of unanswered samples after the stall
+    assert s["late_samples"] >= 1 and 250.0 <= s["pace_slipped_ms"] <= 600.0, s
+    assert s["pace_late_max_ms"] >= 250.0
+
+
 def test_hold_last_steps_on_the_wall_clock_when_px4_answers_at_a_lower_rate(tmp_path):
     """PX4 fed by an offboard controller answers only when that controller commands (here every 3rd
     sample): with hold_last the paced plant holds the last outputs in between; PX4 falling silent is

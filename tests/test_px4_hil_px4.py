@@ -130,3 +130,58 @@ def test_companion_through_px4_rates_mavlink(tmp_path):
     assert res["duration_s"] >= 15.9
     assert res["post_event_peak_m"] <= 0.5
     assert res["lambda_hat_final"] is None        # PX4 allocates: no effectiveness estimate
+
+
+def test_companion_through_px4_live_injection_acts_on_the_plant(tmp_path):
+    """``pmrac-mav inject`` during a companion flight through real PX4 (``actuators-dds``) reaches the
+    plant over its own injection port: rotor 3 -> 0.7 and a 2 m/s wind act on the truth, the
+    companion's λ̂₃ follows the injected efficiency, nothing crashes, PX4 lands."""
+    if not os.environ.get("MICROXRCE_AGENT"):
+        pytest.skip("needs the Micro XRCE-DDS agent: set MICROXRCE_AGENT to the MicroXRCEAgent binary")
+    pytest.importorskip("cyclonedds", reason="needs the dds extra: pip install 'pmrac-mav[dds]'")
+    import csv
+    import threading
+    import time
+
+    from pmrac_mav.cli import main
+    from pmrac_mav.link.transport import free_udp_port
+    from pmrac_mav.runtime.fly_px4 import fly_px4_companion
+
+    sc = tmp_path / "px4_inject_hover.toml"
+    sc.write_text(hover_scenario_toml(SCEN.parent / "vehicles" / "px4_sih_quadx.toml", 16.0,
+                                      head='name = "px4_inject_hover"\nseed = 5', airborne=True))
+    port = free_udp_port()
+    logs = tmp_path / "inject"
+    sent: dict = {}
+
+    def scenario_t() -> float:
+        try:
+            with (logs / "truth.csv").open(newline="") as fh:
+                rows = list(csv.DictReader(fh))
+            return float(rows[-1]["scenario_t_s"]) if rows else float("nan")
+        except (OSError, KeyError, ValueError, IndexError):
+            return float("nan")
+
+    def injector():
+        end = time.monotonic() + 400.0
+        while time.monotonic() < end and not scenario_t() >= 3.0:
+            time.sleep(0.2)
+        url = f"udpin:127.0.0.1:{port}"
+        sent["motor"] = main(["inject", "--connect", url, "motor", "3", "--efficiency", "0.7"])
+        sent["wind"] = main(["inject", "--connect", url, "wind", "--speed", "2", "--from", "270"])
+        sent["at"] = scenario_t()
+
+    th = threading.Thread(target=injector, daemon=True)
+    th.start()
+    res = fly_px4_companion(sc, output="actuators-dds", controller="hierarchical", log_dir=logs,
+                            inject_url=f"udpout:127.0.0.1:{port}", say=lambda text: print(f"  {text}"))
+    th.join(5)
+    print(json.dumps({k: res.get(k) for k in ("post_event_peak_m", "lambda_hat_final", "plant_injections",
+                                              "crashed", "px4_disarmed_after_landing")}), sent)
+    assert sent.get("motor") == 0 and sent.get("wind") == 0, sent
+    assert res["plant_injections"]["param_set"] >= 3                 # SIM_MOT3_EFF, SIM_WIND_SPD/DIR
+    with (logs / "truth.csv").open(newline="") as fh:
+        last = list(csv.DictReader(fh))[-1]
+    assert float(last["lambda_3"]) == pytest.approx(0.7) and float(last["wind_e_m_s"]) == pytest.approx(2.0, abs=0.01)
+    assert not res["crashed"] and res["px4_disarmed_after_landing"]
+    assert abs(res["lambda_hat_final"][2] - 0.7) <= 0.05, res["lambda_hat_final"]

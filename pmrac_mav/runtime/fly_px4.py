@@ -423,6 +423,7 @@ def summarise_px4(sc, truth_path: Path, comp_log: Path, scen_s: float, climb_s: 
     out["px4_answer_latency_ms_p99"] = simsum.get("answer_latency_ms_p99")
     out["plant_late_samples"] = simsum.get("late_samples")
     out["plant_pace_late_max_ms"] = simsum.get("pace_late_max_ms")
+    out["plant_pace_slipped_ms"] = simsum.get("pace_slipped_ms")
     out["plant_held_samples"] = simsum.get("held_samples")
     out["plant_injections"] = simsum.get("injections")
     out["events_applied"] = simsum.get("events_applied")

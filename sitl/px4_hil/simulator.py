@@ -77,9 +77,12 @@ from .sensors import SAMPLE_PERIOD_US, HilNoise, HilSensors
 
 BOOT_WAIT_S = 0.005
 HOLD_MIN_WAIT_S = 0.0005
-PACE_LATE_S = 0.02
-"""Paced runs: a sample sent more than this behind its wall-clock slot is counted as late (the
-simulator's process did not get the CPU: PX4's lockstep clock stood still meanwhile)."""
+PACE_SLIP_S = 2 * 0.004
+"""Paced runs: a sample more than this behind its wall-clock slot (the simulator's process did not get
+the CPU) does not catch up: the pacing clock slips by the lag, so simulated time (and with it PX4's
+lockstep clock) stands still while the process was starved. Catching up would step the plant
+through the missed samples back to back on PX4's stale outputs -- up to 0.3 s of open-loop flight
+measured on the loaded 2-core machine, enough to flip the vehicle."""
 DEFAULT_ANSWER_TIMEOUT_S = 10.0
 DEFAULT_FIRST_ANSWER_TIMEOUT_S = 120.0
 DEFAULT_CONNECT_TIMEOUT_S = 60.0
@@ -417,6 +420,7 @@ class HilSimulator:
         self._wall_answer = None   # wall time of PX4's last HIL_ACTUATOR_CONTROLS
         self.trace: list = []      # (t_s, N, E, D, armed) at LOG_RATE_HZ, truth
         self.pace_late_max_s = 0.0 # paced runs: the largest lag of a sample behind its wall-clock slot
+        self.slipped_s = 0.0       # paced runs: wall time the pacing clock slipped (see PACE_SLIP_S)
 
     # ------------------------------------------------------------------ helpers
     @property
@@ -539,10 +543,11 @@ class HilSimulator:
             ahead = (t - self.k_engaged * SAMPLE_S) / self.opt.speed - (time.monotonic() - self.wall_engaged)
             if ahead > 0:
                 time.sleep(ahead)
-            elif -ahead > self.pace_late_max_s:          # behind the wall clock (this process starved)
-                self.pace_late_max_s = -ahead
-            if -ahead > PACE_LATE_S:
+            elif -ahead > PACE_SLIP_S:                   # behind the wall clock (this process starved)
+                self.pace_late_max_s = max(self.pace_late_max_s, -ahead)
                 self.stats["late_samples"] += 1
+                self.slipped_s += -ahead
+                self.wall_engaged += -ahead              # slip: no open-loop catch-up
         sent = time.monotonic()
         try:
             self._sock.sendall(frame)
@@ -721,6 +726,7 @@ class HilSimulator:
             "held_samples": int(self.stats["held_samples"]),
             "late_samples": int(self.stats["late_samples"]),
             "pace_late_max_ms": round(self.pace_late_max_s * 1e3, 1) if self.opt.speed is not None else None,
+            "pace_slipped_ms": round(self.slipped_s * 1e3, 1) if self.opt.speed is not None else None,
             "malformed_frames": int(self.codec.bad_frames),
             "nonfinite_controls": int(self.stats["nonfinite_controls"]),
             "clamped_controls": int(self.stats["clamped_controls"]),
