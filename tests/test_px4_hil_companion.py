@@ -169,7 +169,7 @@ def test_attitude_gains_override_writes_a_valid_controller_file(tmp_path):
     att = cfg.attitude
     assert list(att.k_att) == [4.0, 4.0, 2.0] and list(att.kw) == [0.15] * 3 and list(att.kiw) == [0.10, 0.10, 0.08]
     assert cfg.position == default.position                  # only the attitude gains change
-    with pytest.raises(ValueError, match="no 'k_att"):
+    with pytest.raises(ValueError, match=r"no \[attitude\] table"):
         bad = tmp_path / "bad.toml"
-        bad.write_text("[attitude]\n")
+        bad.write_text("[position]\n")
         gains_config(bad, tmp_path / "c2.toml", SOFT_ATTITUDE_GAINS)

@@ -133,15 +133,18 @@ def _pick_instance(say) -> int:
 
 def gains_config(base_path: Path | None, out: Path, gains: dict) -> Path:
     """A controller config file: ``base_path`` (default: the built-in defaults file) with the attitude
-    gains ``gains`` (``{"k_att": "[..]", ...}``, e.g. :data:`SOFT_ATTITUDE_GAINS`) put in."""
+    gains ``gains`` (``{"k_att": "[..]", ...}``, e.g. :data:`SOFT_ATTITUDE_GAINS`) put in: a gain line
+    already in the file is replaced, else it goes into ``[attitude]`` (overriding the derived gain)."""
     from ..resources import find_controller
 
     base = Path(base_path) if base_path is not None else find_controller("default")
     text = base.read_text()
     for key, value in gains.items():
         text, n = re.subn(rf"(?m)^{key}\s*=\s*\[[^\]]*\]", f"{key} = {value}", text, count=1)
+        if n == 0:
+            text, n = re.subn(r"(?m)^\[attitude\][^\n]*$", lambda m: f"{m.group(0)}\n{key} = {value}", text, count=1)
         if n != 1:
-            raise ValueError(f"controller config {base}: no '{key} = [...]' line to set")
+            raise ValueError(f"controller config {base}: no [attitude] table to set '{key}' in")
     out.write_text(text)
     return out
 
