@@ -64,8 +64,9 @@ def test_rotor3_wind_identifies_the_fault_and_the_wind():
     lam = np.array(j["lambda_hat_final"])
     assert abs(lam[2] - 0.8) < 0.05
     assert np.all(np.abs(lam[[0, 1, 3]] - 1.0) < 0.06)
-    # 3 m/s east wind on 1 N s/m drag: about 3 N east
-    assert j["theta_d_pos_hat_final_n"][1] == pytest.approx(3.0, abs=0.6)
+    # 3 m/s east wind on 1 N s/m drag: about 3 N east (the 10 s mean: one sample of θ̂_d moves ±0.8 N
+    # with the sensor noise)
+    assert j["theta_d_pos_mean10_n"][1] == pytest.approx(3.0, abs=0.3)
 
 
 def test_unified_flies_the_same_scenario():

@@ -10,6 +10,7 @@ import pytest
 from pmrac_mav.config.sensors import ChannelConfig, SensorsConfig
 from sitl.dynamics import G, make_state
 from sitl.plant import Plant
+from sitl.noise import normal4, philox4x32
 from sitl.sensors import (
     CHANNELS, M_OMEGA, M_POS, M_Q, M_VEL, MEAS_SIZE, NOISE_SIZE, SensorModel, sense,
 )
@@ -225,3 +226,92 @@ def test_sense_kernel_matches_python():
     sense(x, noise, bias, oa)
     sense.py_func(x, noise, bias, ob)
     np.testing.assert_allclose(oa, ob, atol=1e-12)
+
+
+# --- counter-based noise (sitl.noise) ----------------------------------------------------------
+# Random123's known-answer vectors for Philox4x32-10 (tests/kat_vectors): counter, key -> output
+PHILOX_KAT = [
+    ((0, 0, 0, 0), (0, 0), (0x6627E8D5, 0xE169C58D, 0xBC57AC4C, 0x9B00DBD8)),
+    ((0xFFFFFFFF,) * 4, (0xFFFFFFFF,) * 2, (0x408F276D, 0x41C83B0E, 0xA20BC7C6, 0x6D5451FD)),
+    ((0x243F6A88, 0x85A308D3, 0x13198A2E, 0x03707344), (0xA4093822, 0x299F31D0),
+     (0xD16CFE09, 0x94FDCCEB, 0x5001E420, 0x24126EA1)),
+]
+
+
+@pytest.mark.parametrize("ctr,key,expected", PHILOX_KAT)
+def test_philox_known_answers_compiled_and_interpreted(ctr, key, expected):
+    assert tuple(philox4x32(*ctr, *key)) == expected
+    assert tuple(getattr(philox4x32, "py_func", philox4x32)(*ctr, *key)) == expected
+
+
+def test_normal4_compiled_equals_interpreted():
+    key = np.array([0x12345678, 0x9ABCDEF0], dtype=np.int64)
+    for index in (-3, 0, 1, 2 ** 33 + 5):
+        a = normal4(key, index, 2, 0)
+        b = getattr(normal4, "py_func", normal4)(key, index, 2, 0)
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-15)
+
+
+ALL_1KHZ = SensorsConfig(
+    position=ChannelConfig(noise=0.1, bias=(0.05, -0.02, 0.01), rate_hz=1000.0),
+    velocity=ChannelConfig(noise=0.2, bias=(0.0, 0.1, 0.0), rate_hz=1000.0),
+    attitude=ChannelConfig(noise=0.01, bias=(0.002, 0.0, -0.003), rate_hz=1000.0),
+    rates=ChannelConfig(noise=0.05, bias=(0.01, 0.02, -0.01), rate_hz=1000.0, delay_s=0.003),
+)
+
+
+def _sampled_errors(sm, x, n, every=1):
+    """Measurement minus truth of the rate-sampled outputs (the path the runner and the SITL use)."""
+    q_true = x[M_Q:M_Q + 4]
+    rows = []
+    for k in range(n):
+        sm.push(k * sm.dt_s, x)
+        if k % every == 0:
+            m, _ = sm.latest(k * sm.dt_s)
+            rv = 2.0 * quat_mul(quat_conj(q_true), m[M_Q:M_Q + 4])[1:]
+            rows.append(np.concatenate([m[M_POS:M_POS + 3] - x[M_POS:M_POS + 3],
+                                        m[M_VEL:M_VEL + 3] - x[M_VEL:M_VEL + 3], rv,
+                                        m[M_OMEGA:M_OMEGA + 3] - x[M_OMEGA:M_OMEGA + 3]]))
+    return np.array(rows)
+
+
+def test_sampled_noise_statistics_std_bias_white_gaussian():
+    """The rate-sampled outputs: std and bias as configured, the bias constant (no walk), the noise
+    white (no correlation between successive samples, axes or channels) and Gaussian (tails, kurtosis)."""
+    x = truth_state()
+    n = 40000
+    err = _sampled_errors(SensorModel(ALL_1KHZ, np.random.default_rng(5), dt_s=1e-3), x, n)[10:]
+    sig = np.repeat([c.noise for c in (ALL_1KHZ.position, ALL_1KHZ.velocity, ALL_1KHZ.attitude,
+                                       ALL_1KHZ.rates)], 3)
+    bias = np.concatenate([ALL_1KHZ.position.bias, ALL_1KHZ.velocity.bias, ALL_1KHZ.attitude.bias,
+                           ALL_1KHZ.rates.bias])
+    m = len(err)
+    np.testing.assert_allclose(err.std(axis=0), sig, rtol=0.03)
+    assert np.all(np.abs(err.mean(axis=0) - bias) < 5 * sig / math.sqrt(m))
+    half = m // 2   # the bias does not walk: both halves have the same mean
+    assert np.all(np.abs(err[:half].mean(axis=0) - err[half:].mean(axis=0)) < 7 * sig / math.sqrt(half))
+    z = (err - err.mean(axis=0)) / err.std(axis=0)
+    lag1 = (z[1:] * z[:-1]).mean(axis=0)
+    assert np.all(np.abs(lag1) < 5 / math.sqrt(m)), lag1
+    corr = np.corrcoef(z.T)
+    off = corr[~np.eye(12, dtype=bool)]
+    assert np.all(np.abs(off) < 5 / math.sqrt(m)), off.max()
+    frac2, frac3 = (np.abs(z) > 2).mean(), (np.abs(z) > 3).mean()
+    assert 0.0455 * 0.93 < frac2 < 0.0455 * 1.07 and 0.0027 * 0.75 < frac3 < 0.0027 * 1.25
+    kurt = (z ** 4).mean(axis=0)
+    np.testing.assert_allclose(kurt, 3.0, atol=0.12)
+
+
+def test_sampled_noise_depends_on_sample_index_not_on_polling():
+    """Read every step or every 7th step: the samples both see are identical (the noise of sample k of a
+    channel is a function of (seed, channel, k)), so a SITL and the in-process runner agree."""
+    x = truth_state()
+    a = _sampled_errors(SensorModel(ALL_1KHZ, np.random.default_rng(8), dt_s=1e-3), x, 700)
+    b = _sampled_errors(SensorModel(ALL_1KHZ, np.random.default_rng(8), dt_s=1e-3), x, 700, every=7)
+    np.testing.assert_array_equal(a[::7][5:], b[5:])
+    c = _sampled_errors(SensorModel(ALL_1KHZ, np.random.default_rng(9), dt_s=1e-3), x, 700, every=7)
+    assert not np.array_equal(b[5:], c[5:])
+    sm = SensorModel(ALL_1KHZ, np.random.default_rng(8), dt_s=1e-3)
+    np.testing.assert_array_equal(sm.sample_noise("position", 350), sm.sample_noise("position", 350))
+    np.testing.assert_allclose(a[350, 0:3] - ALL_1KHZ.position.bias, sm.sample_noise("position", 350),
+                               rtol=0, atol=1e-12)

@@ -43,7 +43,7 @@ from .log import LOG_COLUMNS, FlightLog, log_row
 from .metrics import flight_metrics
 from sitl.dynamics import CRASH_REASONS, PL_GROUND_Z, W_IMPACT_MAX, W_RESTING, X_POS, crash_check
 from sitl.plant import Plant, advance
-from sitl.sensors import M_OMEGA, M_POS, M_Q, M_VEL, MEAS_SIZE, SAMPLES_PER_CALL, sensor_latest
+from sitl.sensors import M_OMEGA, M_POS, M_Q, M_VEL, MEAS_SIZE, NOISE_SIZE, sensor_latest
 from sitl.timeline import TimelinePlayer
 
 LOOP_DONE = 0
@@ -84,12 +84,12 @@ class SensorArrays(NamedTuple):
     delay: np.ndarray
     k_last: np.ndarray
     enabled: bool
-    noise: np.ndarray
-    idx: np.ndarray
+    key: np.ndarray
+    sigma: np.ndarray
     bias: np.ndarray
     meas: np.ndarray
     meas_acc: np.ndarray
-    scratch: np.ndarray
+    noise: np.ndarray
 
 
 class ControllerArrays(NamedTuple):
@@ -144,8 +144,8 @@ def closed_loop(k, k_end, n_ticks, n_inner, outer_every, dt_phys, pl, wd, sn, ct
     :class:`WindArrays`, :class:`SensorArrays`, :class:`ControllerArrays`,
     :class:`RunArrays`.
 
-    Returns ``LOOP_DONE``, ``LOOP_REFILL`` (a noise block ran low: the caller
-    draws a new one and calls again from ``out[0]``), or ``LOOP_CRASH`` (crash
+    Returns ``LOOP_DONE``, ``LOOP_REFILL`` (the wind's noise block ran low: the
+    caller draws a new one and calls again from ``out[0]``), or ``LOOP_CRASH`` (crash
     code in ``out[1]``).  ``counters`` (airborne only) = [inner ticks with a rotor on a
     limit, inner ticks, ticks with a rotor at 0 N, ticks with a rotor at T_max, outer
     ticks whose force was tilt/thrust-limited, outer ticks]; ``u_acc`` = per-rotor sum
@@ -153,20 +153,17 @@ def closed_loop(k, k_end, n_ticks, n_inner, outer_every, dt_phys, pl, wd, sn, ct
     """
     x, prm, work, lam, force_ext, torque_ext = pl.x, pl.prm, pl.work, pl.lam, pl.force_ext, pl.torque_ext
     wind_noise, wind_idx, wind_ned = wd.noise, wd.idx, wd.wind_ned
-    s_enabled, s_noise, s_idx, meas = sn.enabled, sn.noise, sn.idx, sn.meas
+    meas = sn.meas
     S, P, mix, q, w, pos, vel, ref = ct.S, ct.P, ct.mix, ct.q, ct.w, ct.pos, ct.vel, ct.ref
     log, log_i, counters, u_acc, out = run.log, run.log_i, run.counters, run.u_acc, run.out
     dt_inner = n_inner * dt_phys
     while k < k_end:
-        if s_enabled and s_noise.shape[0] - s_idx[0] < SAMPLES_PER_CALL:
-            out[0] = k
-            return LOOP_REFILL
         if k < n_ticks and wind_noise.shape[0] - wind_idx[0] < n_inner:
             out[0] = k
             return LOOP_REFILL
         t = k * dt_inner
-        sensor_latest(t, sn.period, sn.delay, sn.k_last, s_enabled, sn.hist_t, sn.hist_x, sn.hist_head,
-                      s_noise, s_idx, sn.bias, meas, sn.meas_acc, sn.scratch)
+        sensor_latest(t, sn.period, sn.delay, sn.k_last, sn.enabled, sn.hist_t, sn.hist_x, sn.hist_head,
+                      sn.key, sn.sigma, sn.bias, meas, sn.meas_acc, sn.noise)
         for j in range(3):
             pos[j] = meas[M_POS + j]
             vel[j] = meas[M_VEL + j]
@@ -256,7 +253,7 @@ def simulate(scenario: ScenarioConfig, architecture: str = "baseline",
     })
     crash = scenario.crash
     sens, wind = plant.sensors, plant.wind
-    meas = (np.zeros(MEAS_SIZE), np.zeros(3), np.zeros(MEAS_SIZE))
+    meas = (np.zeros(MEAS_SIZE), np.zeros(3), np.zeros(NOISE_SIZE))
     ctrl_bufs = (np.zeros((4, 4)), np.zeros(4), np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(REF_SIZE))
     run = RunArrays(traj_kind, traj_prm, math.radians(crash.max_tilt_deg), crash.max_pos_err_m,
                     crash.max_touchdown_speed_m_s, log.data, np.zeros(1, dtype=np.int64),
@@ -272,15 +269,13 @@ def simulate(scenario: ScenarioConfig, architecture: str = "baseline",
         nxt = [et for et in event_ticks if et > k]
         k_end = min(n_ticks + 1, k + 1 if ramping else (min(nxt) if nxt else n_ticks + 1))
         while True:
-            if sens.enabled:
-                sens.ensure_noise()
             wind.ensure_noise(n_inner)
-            # (re)built at every call: the Python side replaces a noise block that ran low
+            # (re)built at every call: the Python side replaces the wind's noise block when it ran low
             pl = PlantArrays(plant.x, plant.prm, plant.work, plant.lam, plant.lam_target, plant.lam_rate,
                              plant.force_ext_ned, plant.torque_ext_frd, plant.accel_frd)
             wd = WindArrays(wind.state, wind.prm, wind.noise, wind.noise_idx, wind.wind_ned)
             sn = SensorArrays(sens.hist_t, sens.hist_x, sens.hist_head, sens.period_s, sens.delay_s, sens.k_last,
-                              sens.enabled, sens.noise, sens.noise_idx, sens.bias12, *meas)
+                              sens.enabled, sens.key, sens.sigma12, sens.bias12, *meas)
             ct = ControllerArrays(ctrl.S, ctrl.P, *ctrl_bufs)
             status = closed_loop(k, k_end, n_ticks, n_inner, outer_every, plant.dt_s, pl, wd, sn, ct, run)
             k = int(out[0])
