@@ -34,6 +34,7 @@ TARGETS = {
     "controller_hierarchical_p99_us": 20.0,
     "plant_step_median_us": 3.0,
     "closed_loop_rtf": 200.0,
+    "closed_loop_outside_kernel_ms": 10.0,
     "rotorpy_ratio": 300.0,
     "lockstep_rtf": 5.0,
     "latency_p50_us": 100.0,
@@ -129,18 +130,22 @@ def bench_plant(calls: int = DEFAULT_CALLS) -> dict:
 
 def bench_closed_loop(scenario: str = DEFAULT_SCENARIO, reps: int = DEFAULT_REPS,
                       architecture: str = "hierarchical") -> dict:
-    """Real-time factor (simulated s per wall s) of the in-process closed loop."""
+    """Real-time factor (simulated s per wall s) of the in-process closed loop, and the time of a
+    ``simulate`` call spent outside its compiled kernel (set-up, events, wind noise blocks, metrics)."""
     from .config.scenario import load_scenario
     from .sim.runner import simulate
 
     sc = load_scenario(scenario)
     simulate(sc, architecture, duration_s=1.0)  # compile / load the cache
-    rtf = []
+    rtf, outside = [], []
     for _ in range(reps):
+        a = time.perf_counter()
         r = simulate(sc, architecture)
+        outside.append(1e3 * (time.perf_counter() - a - r.kernel_s))
         rtf.append(r.log.t[-1] / r.wall_s)
     return {"scenario": sc.name, "architecture": architecture, "physics_rate_hz": sc.physics_rate_hz,
-            "simulated_s": sc.duration_s, "rtf_median": float(np.median(rtf)), "rtf_all": rtf}
+            "simulated_s": sc.duration_s, "rtf_median": float(np.median(rtf)), "rtf_all": rtf,
+            "outside_kernel_ms_median": float(np.median(outside)), "outside_kernel_ms_all": outside}
 
 
 def bench_startup(reps: int = 3) -> dict:
@@ -238,6 +243,7 @@ def _check_targets(res: dict) -> dict:
         "controller_hierarchical_p99_us": (h["p99_us"], "<="),
         "plant_step_median_us": (res["plant"]["python_call"]["median_us"], "<="),
         "closed_loop_rtf": (res["closed_loop"]["rtf_median"], ">="),
+        "closed_loop_outside_kernel_ms": (res["closed_loop"]["outside_kernel_ms_median"], "<="),
     }
     if res.get("rotorpy"):
         checks["rotorpy_ratio"] = (res["rotorpy"]["ratio"], ">=")
@@ -273,7 +279,8 @@ def format_table(res: dict) -> str:
     lines.append(f"plant step inside the compiled loop (µs/step)         {p['compiled_loop_us_per_step']:7.3f}")
     c = res["closed_loop"]
     lines.append(f"in-process closed loop, {c['scenario']} ({c['simulated_s']:.0f} s, "
-                 f"{c['physics_rate_hz']:.0f} Hz physics): {c['rtf_median']:.0f}x real time")
+                 f"{c['physics_rate_hz']:.0f} Hz physics): {c['rtf_median']:.0f}x real time; "
+                 f"{c['outside_kernel_ms_median']:.1f} ms per flight outside the compiled kernel")
     lines.append(f"process start to first flight (warm kernel cache): {res['startup']['warm_start_s']:.2f} s")
     if res.get("rotorpy"):
         r = res["rotorpy"]

@@ -317,6 +317,81 @@ def test_sigkill_mid_run_then_resume_flies_only_what_is_missing(tmp_path, local_
     assert done_before < set(seen)
 
 
+def test_guided_chunks_shrink_to_single_flights_and_keep_the_order():
+    from pmrac_mav.campaign.execute import GUIDED_SHARE, plan_chunks
+
+    spec = load_spec(ROOT / "configs" / "campaigns" / "thesis_envelope.toml")
+    todo = [(n, c) for n in range(40) for c in spec.controllers]
+    chunks = plan_chunks(spec, todo, 2)
+    sizes = [len(c) for c in chunks]
+    assert [f for c in chunks for f in c] == todo                       # every flight once, in order
+    assert sizes == sorted(sizes, reverse=True) and sizes[-1] == 1     # big first, one flight last
+    assert sizes[0] <= -(-len(todo) // (2 * GUIDED_SHARE))               # 1/(share x workers) of them
+    big = plan_chunks(spec, [(n, c) for n in range(3000) for c in spec.controllers], 2)
+    assert max(len(c) for c in big) < 60                                 # capped by the compute per chunk
+    assert [len(c) for c in plan_chunks(spec, todo, 2, chunk_flights=7)][:3] == [7, 7, 7]
+
+
+@needs_arrow
+def test_journal_skips_a_torn_line_and_compaction_adds_only_missing_rows(tmp_path):
+    from pmrac_mav.campaign import store
+
+    spec = _spec()
+    store.write_manifest(tmp_path, spec)
+    rows = [{"campaign": "c", "identity": spec.identity, "draw": n, "controller": "baseline", "error": None,
+             "pos_err_peak_m": 0.1 * n, "lambda_hat_final": None, "finished_unix_s": time.time()} for n in range(4)]
+    store.write_chunk(tmp_path, rows[:2])
+    j = store.Journal(tmp_path)
+    assert all(j.append(r) for r in rows[1:]) and not j.append(rows[3])   # each (draw, controller) once
+    j.close()
+    with open(j.path, "ab") as fh:                                          # a kill in the middle of a write
+        fh.write(b'{"draw": 9, "controller": "baseline", "pos_er')
+    assert store.done_flights(tmp_path) == {(n, "baseline") for n in range(4)}
+    assert store.read_results(tmp_path).num_rows == 4
+    new = store.compact_journals(tmp_path)
+    assert new is not None and not store.journal_files(tmp_path)
+    import pyarrow.parquet as pq
+
+    assert pq.read_table(new).column("draw").to_pylist() == [2, 3]       # row 1 was in the dataset already
+    assert sorted(pq.read_table(tmp_path / "results").column("draw").to_pylist()) == [0, 1, 2, 3]
+
+
+@needs_arrow
+@pytest.mark.slow
+def test_each_flight_is_on_disk_when_it_ends_not_when_its_chunk_does(tmp_path, local_run):
+    """One chunk of 80 flights, SIGKILL mid-chunk: the flights finished before the kill are in the journal
+    (no Parquet file exists yet), at most the one in progress is lost, and --resume flies only the rest."""
+    from pmrac_mav.campaign import store
+
+    spec_path = small_spec(tmp_path, name="journal", draws=80, duration=8.0, controllers=("baseline",))
+    out = tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, "-m", "pmrac_mav.cli", "campaign", str(spec_path), "--out", str(out),
+                             "--workers", "1", "--chunk", "80", "--quiet"], cwd=ROOT,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        t_end = time.monotonic() + 120
+        while proc.poll() is None and time.monotonic() < t_end:
+            if sum(f.read_bytes().count(b"\n") for f in store.journal_files(out)) >= 5:
+                break
+            time.sleep(0.005)
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=10)
+    finally:
+        if proc.poll() is None:
+            os.kill(proc.pid, signal.SIGKILL)
+            proc.wait()
+    assert not store.result_files(out), "killed before the chunk ended: no Parquet file yet"
+    done = store.done_flights(out)
+    assert 5 <= len(done) < 80 and done == {(n, "baseline") for n in range(len(done))}
+    assert main(["campaign", str(spec_path), "--out", str(out), "--resume", "--workers", "1", "--quiet"]) == 0
+    import pyarrow.parquet as pq
+
+    t = pq.read_table(out / "results", columns=["draw", "controller"])
+    seen = list(zip(t.column("draw").to_pylist(), t.column("controller").to_pylist()))
+    assert sorted(seen) == [(n, "baseline") for n in range(80)]    # every flight once: none lost, none twice
+    assert not store.journal_files(out)
+
+
 @needs_dask
 @pytest.mark.slow
 def test_dask_cluster_flies_the_same_rows(local_run, capsys):
@@ -325,10 +400,22 @@ def test_dask_cluster_flies_the_same_rows(local_run, capsys):
 
     spec_path, out_local = local_run
     out = out_local.parent / "dask"
+    from pmrac_mav.campaign import execute as ex
+
     with local_cluster(2) as (addr, pids):
         assert len(pids) == 3 and all(_alive(p) for p in pids)
         rc = main(["campaign", str(spec_path), "--out", str(out), "--scheduler", addr, "--chunk", "2", "--quiet"])
+        # the rows reach the coordinator flight by flight (worker events), before their chunk's result
+        spec = load_spec(spec_path)
+        backend = ex.DaskBackend(spec, addr, timeout_s=60.0)
+        try:
+            ex.store.write_manifest(out_local.parent / "dask2", spec)
+            st = ex.run(spec, out_local.parent / "dask2", backend, ex.missing_flights(spec, set()), quiet=True,
+                        chunk_flights=6)
+        finally:
+            backend.close()
     assert rc == 0
+    assert st.flights_done == 12 and st.streamed >= 6 and all(0 <= x < 30 for x in st.persist_latency_s)
     assert not any(_alive(p) for p in pids)
     cols = ["draw", "controller", "pos_err_peak_m", "pos_err_rms_m", "crashed", "seed"]
     a = read_results(out_local).select(cols).to_pylist()

@@ -8,14 +8,24 @@ draws of the spec, every controller):
 - **per-flight overhead**: per flight, the time outside the runner's timed
   closed loop (drawing the parameters, building the scenario, plant and
   controller, metrics, the row): ``flight_s - wall_s``; median and p95; and
-  the time outside the compiled kernel itself (the above plus the Python
-  between kernel calls, mostly numpy drawing the sensor-noise blocks);
-- **local, 2 workers**: the whole campaign path (chunks, a process pool of 2,
-  one Parquet file per chunk) — ``T2``; parallel efficiency ``T1 / (2 T2)``;
+  the time outside the compiled kernel itself, ``flight_s - kernel_s`` (the
+  above plus the Python between kernel calls: the event timeline and the
+  wind's noise blocks; the sensor noise is drawn inside the kernel);
+- **local, 2 workers**: the whole campaign path (guided chunks, a process pool
+  of 2, each row streamed to the journal when its flight ends, one Parquet
+  file per chunk) — ``T2``; parallel efficiency ``T1 / (2 T2)``;
 - **Dask, 2 workers**: the same through a real scheduler and 2 worker
   processes started on 127.0.0.1 — efficiency ``T1 / (2 T_dask)``;
-- **scheduling share**: 1 - (compute time reported by the workers) /
-  (workers x wall time) of each parallel run;
+- **scheduling share**: 1 - (the flights' time in the workers) / (workers x
+  wall time) of each parallel run; and its CPU-time form, 1 - (the flights'
+  CPU time) / (CPU time of every process of the run), which other jobs on
+  the machine do not move;
+- **persistence**: for each streamed row, the time from the end of its flight
+  in the worker to its line in the journal (median, p95, max); what a kill
+  would lose per worker (the flight in progress, vs the longest chunk if rows
+  were saved per chunk only); with ``tradeoff``, the same flights again with
+  rows saved per chunk only (no stream) and with one flight per chunk (each
+  flight its own task and Parquet file), for the cost of each way;
 - the time the whole spec would take at the measured 2-worker rate
   (``projected``), and with ``--full`` the measured time of the whole spec;
 - **CPU-time efficiency**: the CPU time of the serial run divided by the CPU
@@ -46,7 +56,8 @@ import numpy as np
 from . import execute as ex
 
 TARGETS = {"local_efficiency": (0.90, ">="), "dask_efficiency": (0.80, ">="),
-           "overhead_median_ms": (10.0, "<="), "scheduling_share_local": (0.05, "<="),
+           "overhead_median_ms": (10.0, "<="), "outside_kernel_median_ms": (10.0, "<="),
+           "scheduling_share_local": (0.05, "<="),
            "scheduling_share_dask": (0.05, "<="), "full_spec_s": (300.0, "<="),
            "projected_full_s": (300.0, "<=")}
 
@@ -71,14 +82,14 @@ def _cpu_s(pid: int) -> float:
         return float("nan")
 
 
-def _parallel(spec, backend, todo, label, pids):
+def _parallel(spec, backend, todo, label, pids, stream=True, chunk_flights=None):
     """Run ``todo`` on ``backend``; returns (stats, CPU seconds of the processes ``pids`` + this one)."""
     with tempfile.TemporaryDirectory(prefix=f"pmrac-bench-{label}-") as d:
         out = Path(d)
         ex.store.write_manifest(out, spec)
         c0 = {p: _cpu_s(p) for p in pids}
         p0 = time.process_time()
-        st = ex.run(spec, out, backend, todo, quiet=True)
+        st = ex.run(spec, out, backend, todo, quiet=True, stream=stream, chunk_flights=chunk_flights)
         cpu = time.process_time() - p0 + sum(_cpu_s(p) - c for p, c in c0.items())
         n_rows = len(ex.store.done_flights(out))
     if n_rows != len(todo):
@@ -86,43 +97,24 @@ def _parallel(spec, backend, todo, label, pids):
     return st, cpu
 
 
-KERNEL_PROBE_FLIGHTS = 30
+def _ms(a) -> dict | None:
+    a = np.asarray(a, dtype=float)
+    if not a.size:
+        return None
+    return {"median": float(1e3 * np.median(a)), "p95": float(1e3 * np.percentile(a, 95)),
+            "max": float(1e3 * a.max())}
 
 
-def _outside_kernel(spec, tasks) -> dict:
-    """Per flight, everything but the compiled closed-loop kernel (setup, noise blocks, metrics, row).
-
-    Times each call of :func:`pmrac_mav.sim.runner.closed_loop` through a wrapper installed for
-    this measurement only (the flights are the same; the wrapper adds ~1 µs per call).
-    """
-    from ..sim import runner
-
-    kernel = runner.closed_loop
-    spent = [0.0]
-
-    def timed(*a):
-        t = time.perf_counter()
-        try:
-            return kernel(*a)
-        finally:
-            spent[0] += time.perf_counter() - t
-
-    out = []
-    runner.closed_loop = timed
-    try:
-        for n, ctrl in tasks:
-            spent[0] = 0.0
-            t = time.perf_counter()
-            ex.fly(spec, n, ctrl)
-            out.append(1e3 * (time.perf_counter() - t - spent[0]))
-    finally:
-        runner.closed_loop = kernel
-    a = np.array(out)
-    return {"median": float(np.median(a)), "p95": float(np.percentile(a, 95)), "flights": len(a)}
+def _round(st, cpu) -> dict:
+    """The figures of one parallel run."""
+    return {"wall_s": st.wall_s, "cpu_s": cpu, "chunks": st.chunks, "scheduling_share": st.scheduling_share,
+            "scheduling_share_cpu": 1.0 - st.compute_cpu_s / cpu if cpu > 0 else None,
+            "largest_chunk_s": st.chunk_s_max, "streamed_rows": st.streamed, "rows": st.flights_done,
+            "persist_latency_ms": _ms(st.persist_latency_s)}
 
 
 def run_bench(spec_path=None, draws: int = 40, dask: bool = True, full: bool = False, workers: int = 2,
-              rounds: int = 3) -> dict:
+              rounds: int = 3, tradeoff: bool = False) -> dict:
     """Serial, local and Dask runs of the same flights, ``rounds`` times in turn; the best round counts.
 
     On a shared machine the CPU the benchmark gets changes from minute to minute; taking the
@@ -144,7 +136,7 @@ def run_bench(spec_path=None, draws: int = 40, dask: bool = True, full: bool = F
     ex.prepare_worker(spec)
     res["warmup_s"] = time.perf_counter() - t
     runs: dict[str, list] = {"serial": [], "local": [], "dask": []}
-    over = []
+    over, outside = [], []
     with contextlib.ExitStack() as stack:
         local = ex.LocalBackend(spec, workers)
         stack.callback(local.close)
@@ -165,18 +157,28 @@ def run_bench(spec_path=None, draws: int = 40, dask: bool = True, full: bool = F
             rows, _, _ = ex.run_chunk(spec, todo)
             runs["serial"].append({"wall_s": time.perf_counter() - t, "cpu_s": time.process_time() - c,
                                    "loop_s_median": float(np.median([r["wall_s"] for r in rows if r.get("wall_s")]))})
-            over += [1e3 * r["overhead_s"] for r in rows if r.get("error") is None]
-            st, cpu = _parallel(spec, local, todo, "local", list(local.pool._processes))
-            runs["local"].append({"wall_s": st.wall_s, "cpu_s": cpu, "chunks": st.chunks,
-                                  "scheduling_share": st.scheduling_share})
+            good = [r for r in rows if r.get("error") is None]
+            over += [1e3 * r["overhead_s"] for r in good]
+            outside += [1e3 * (r["flight_s"] - r["kernel_s"]) for r in good]
+            runs["local"].append(_round(*_parallel(spec, local, todo, "local", list(local.pool._processes))))
             if dask_b is not None:
-                st, cpu = _parallel(spec, dask_b, todo, "dask", dask_pids)
-                runs["dask"].append({"wall_s": st.wall_s, "cpu_s": cpu, "chunks": st.chunks,
-                                     "scheduling_share": st.scheduling_share})
+                runs["dask"].append(_round(*_parallel(spec, dask_b, todo, "dask", dask_pids)))
+        if tradeoff:
+            # the same flights, persisted per chunk only (no stream), and as one flight per chunk
+            res["tradeoff"] = {}
+            for name, backend, pids in (("local", local, list(local.pool._processes)), ("dask", dask_b, dask_pids)):
+                if backend is None:
+                    continue
+                res["tradeoff"][name] = {
+                    "per_chunk_only": _round(*_parallel(spec, backend, todo, name, pids, stream=False)),
+                    "one_flight_per_chunk": _round(*_parallel(spec, backend, todo, name, pids, stream=False,
+                                                              chunk_flights=1))}
+    flight_s = [r["flight_s"] for r in rows if r.get("error") is None]
+    res["flight_ms"] = _ms(flight_s)
     over = np.array(over)
     res["overhead_ms"] = {"median": float(np.median(over)), "p95": float(np.percentile(over, 95)),
                           "max": float(over.max())}
-    res["outside_kernel_ms"] = _outside_kernel(spec, todo[:KERNEL_PROBE_FLIGHTS])
+    res["outside_kernel_ms"] = dict(_ms(np.array(outside) / 1e3), flights=len(outside))
     best = {k: min(v, key=lambda r: r["wall_s"]) for k, v in runs.items() if v}
     t1, cpu1 = best["serial"]["wall_s"], min(r["cpu_s"] for r in runs["serial"])
     res["serial"] = dict(best["serial"], flights_per_s=len(todo) / t1, rounds=runs["serial"])
@@ -188,7 +190,18 @@ def run_bench(spec_path=None, draws: int = 40, dask: bool = True, full: bool = F
                           cpu_efficiency=cpu1 / min(r["cpu_s"] for r in runs[k]),
                           efficiency_per_round=[s_["wall_s"] / (workers * r["wall_s"])
                                                 for s_, r in zip(runs["serial"], runs[k])],
+                          scheduling_share_per_round=[r["scheduling_share"] for r in runs[k]],
+                          scheduling_share_cpu_best=min(r["scheduling_share_cpu"] for r in runs[k]),
                           rounds=runs[k])
+    lat = [r["persist_latency_ms"] for k in ("local", "dask") for r in runs[k] if r["persist_latency_ms"]]
+    res["persistence"] = {
+        "journal_latency_ms": {k: [r["persist_latency_ms"] for r in runs[k]] for k in ("local", "dask") if runs[k]},
+        "streamed_rows_frac": {k: sum(r["streamed_rows"] for r in runs[k]) / max(1, sum(r["rows"] for r in runs[k]))
+                               for k in ("local", "dask") if runs[k]},
+        "at_risk_per_worker_s": {"streamed": res["flight_ms"]["max"] / 1e3,
+                                 "per_chunk_only": max(r["largest_chunk_s"] for k in ("local", "dask")
+                                                       for r in runs[k])},
+        "journal_latency_ms_max": max((x["max"] for x in lat), default=None)}
 
     res["full_spec_flights"] = full_spec.n_flights
     res["projected_full_s"] = full_spec.n_flights / res["local"]["flights_per_s"]
@@ -207,6 +220,7 @@ def run_bench(spec_path=None, draws: int = 40, dask: bool = True, full: bool = F
 
 def _targets(res: dict) -> dict:
     vals = {"local_efficiency": res["local"]["efficiency"], "overhead_median_ms": res["overhead_ms"]["median"],
+            "outside_kernel_median_ms": res["outside_kernel_ms"]["median"],
             "scheduling_share_local": res["local"]["scheduling_share"], "projected_full_s": res["projected_full_s"]}
     d = res.get("dask") or {}
     if "efficiency" in d:
@@ -219,6 +233,14 @@ def _targets(res: dict) -> dict:
         bar, op = TARGETS[k]
         out[k] = {"value": v, "target": f"{op} {bar:g}", "met": bool(v <= bar if op == "<=" else v >= bar)}
     return out
+
+
+def _parallel_line(label: str, r: dict, startup: str) -> str:
+    rounds = ", ".join(f"{100 * x:.1f}" for x in r["scheduling_share_per_round"])
+    return (f"{label} {r['wall_s']:7.2f} s  {r['flights_per_s']:6.2f} flights/s  efficiency {100 * r['efficiency']:.1f} %"
+            f"  scheduling {100 * r['scheduling_share']:.1f} % (rounds {rounds} %; CPU form, best "
+            f"{100 * r['scheduling_share_cpu_best']:.1f} %)  ({r['chunks']} chunks; {startup} {r['startup_s']:.1f} s, "
+            f"excluded); CPU-time efficiency {100 * r['cpu_efficiency']:.1f} %")
 
 
 def format_bench(res: dict) -> str:
@@ -237,21 +259,33 @@ def format_bench(res: dict) -> str:
          f"per-flight overhead outside the compiled loop: median {res['overhead_ms']['median']:.2f} ms, "
          f"p95 {res['overhead_ms']['p95']:.2f} ms, max {res['overhead_ms']['max']:.2f} ms (outside simulate's "
          f"timed loop)",
-         f"per-flight time outside the compiled kernel (also the sensor-noise blocks drawn by numpy): median "
+         f"per-flight time outside the compiled kernel (flight_s - kernel_s): median "
          f"{res['outside_kernel_ms']['median']:.2f} ms, p95 {res['outside_kernel_ms']['p95']:.2f} ms "
-         f"({res['outside_kernel_ms']['flights']} flights)",
-         f"local pool, {lo['workers']} workers:        {lo['wall_s']:7.2f} s  {lo['flights_per_s']:6.2f} flights/s  "
-         f"efficiency {100 * lo['efficiency']:.1f} %  scheduling {100 * lo['scheduling_share']:.1f} %  "
-         f"({lo['chunks']} chunks; start-up {lo['startup_s']:.1f} s, excluded); CPU-time efficiency "
-         f"{100 * lo['cpu_efficiency']:.1f} %"]
+         f"({res['outside_kernel_ms']['flights']} flights; a whole flight: median {res['flight_ms']['median']:.1f} ms)",
+         _parallel_line(f"local pool, {lo['workers']} workers:       ", lo, "start-up")]
     d = res.get("dask") or {}
     if "efficiency" in d:
-        L.append(f"Dask, {d['workers']} workers (loopback):  {d['wall_s']:7.2f} s  {d['flights_per_s']:6.2f} flights/s  "
-                 f"efficiency {100 * d['efficiency']:.1f} %  scheduling {100 * d['scheduling_share']:.1f} %  "
-                 f"({d['chunks']} chunks; cluster ready {d['startup_s']:.1f} s, excluded); CPU-time efficiency "
-                 f"{100 * d['cpu_efficiency']:.1f} %")
+        L.append(_parallel_line(f"Dask, {d['workers']} workers (loopback): ", d, "cluster ready"))
     elif d:
         L.append(f"Dask: {d.get('skipped')}")
+    per = res.get("persistence") or {}
+    for k, lats in (per.get("journal_latency_ms") or {}).items():
+        lats = [x for x in lats if x]
+        if lats:
+            L.append(f"persistence, {k}: {100 * per['streamed_rows_frac'][k]:.1f} % of the rows journaled from the "
+                     f"stream; flight end -> journal line: median "
+                     f"{', '.join('%.1f' % x['median'] for x in lats)} ms, max {max(x['max'] for x in lats):.1f} ms "
+                     f"(per round)")
+    if per:
+        a = per["at_risk_per_worker_s"]
+        L.append(f"a kill loses per worker at most the flight in progress ({1e3 * a['streamed']:.0f} ms of compute, "
+                 f"longest flight); saved per chunk only it would be the chunk in progress (longest "
+                 f"{a['per_chunk_only']:.2f} s)")
+    for k, t in (res.get("tradeoff") or {}).items():
+        for name, r in t.items():
+            L.append(f"trade-off, {k}, {name.replace('_', ' ')}: {r['wall_s']:.2f} s, {r['chunks']} chunks, "
+                     f"scheduling {100 * r['scheduling_share']:.1f} % (CPU form {100 * r['scheduling_share_cpu']:.1f} %)"
+                     f", longest chunk {r['largest_chunk_s']:.2f} s")
     L.append(f"whole spec ({res['full_spec_flights']} flights) at the 2-worker rate: {res['projected_full_s']:.0f} s "
              f"(projected)")
     if "full" in res:

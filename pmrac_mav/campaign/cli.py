@@ -3,7 +3,7 @@
     pmrac-mav campaign SPEC.toml [--out DIR] [--workers N | --scheduler tcp://HOST:8786] [--resume]
     pmrac-mav campaign report DIR
     pmrac-mav campaign fly SPEC.toml --draw N [--controller X] [--json] [--write-scenario FILE]
-    pmrac-mav campaign --bench [SPEC.toml] [--json] [--full]
+    pmrac-mav campaign --bench [SPEC.toml] [--json] [--full] [--tradeoff]
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ USAGE = """\
 pmrac-mav campaign SPEC.toml [--out DIR] [--workers N | --scheduler tcp://HOST:PORT] [--resume]
        pmrac-mav campaign report DIR
        pmrac-mav campaign fly SPEC.toml --draw N [--controller X] [--json] [--write-scenario FILE]
-       pmrac-mav campaign --bench [SPEC.toml] [--json] [--full]"""
+       pmrac-mav campaign --bench [SPEC.toml] [--json] [--full] [--tradeoff]"""
 
 
 def _usage_error(msg: str):
@@ -66,6 +66,8 @@ def _parser(kind: str) -> _Parser:
         p.add_argument("--draws", type=int, default=40, help="draws of the timed runs (default 40)")
         p.add_argument("--rounds", type=int, default=3, help="interleaved rounds, the best counts (default 3)")
         p.add_argument("--no-dask", action="store_true", help="skip the Dask measurement")
+        p.add_argument("--tradeoff", action="store_true", help="also fly the flights saved per chunk only and "
+                       "as one flight per chunk (the cost of each way of persisting)")
     return p
 
 
@@ -155,6 +157,8 @@ def cmd_run(a) -> int:
           f"{len(st.worker_names)} workers"
           + (f", scheduling/I-O/idle {100 * share:.1f} % of worker time" if share is not None else "")
           + (f", {st.errors} flights failed with an error" if st.errors else "")
+          + (f"; each flight journaled {1e3 * sorted(st.persist_latency_s)[len(st.persist_latency_s) // 2]:.0f} ms "
+             f"after it ended (median)" if st.persist_latency_s else "")
           + f"); results in {out}/results; report: pmrac-mav campaign report {out}")
     return EXIT_FAIL if st.errors else EXIT_OK
 
@@ -215,7 +219,7 @@ def cmd_bench(a) -> int:
     _need_extras("pyarrow")
     if not 1 <= a.rounds <= 100 or not 1 <= a.draws <= 100000:
         raise _usage_error("campaign --bench: --rounds must be in [1, 100] and --draws in [1, 100000]")
-    res = run_bench(a.spec, draws=a.draws, dask=not a.no_dask, full=a.full, rounds=a.rounds)
+    res = run_bench(a.spec, draws=a.draws, dask=not a.no_dask, full=a.full, rounds=a.rounds, tradeoff=a.tradeoff)
     print(json.dumps(res) if a.json else format_bench(res))
     return EXIT_OK
 

@@ -1,18 +1,24 @@
 """Flying a campaign: chunks of flights on a local process pool or a Dask cluster.
 
 A *flight* is one (draw, controller).  Flights are grouped into chunks (all
-controllers of consecutive draws together) sized so that one chunk is about
-:data:`CHUNK_TARGET_S` seconds of compute: the cost of scheduling a chunk
-(pickling, a round trip to the worker, writing its Parquet file) is then a
-small fraction of it.  Each worker process prepares itself once — it loads
-(or, after a source change, compiles) the compiled kernels by flying every
-controller for a few milliseconds — and then flies its chunks with the
-in-process runner (:func:`pmrac_mav.sim.runner.simulate`) and returns one row
-per flight: the draw's parameters and every ``pmrac-mav sim --json`` key.
+controllers of consecutive draws together, in order) of decreasing size
+(guided self-scheduling, :func:`plan_chunks`): the first chunks are about
+:data:`CHUNK_TARGET_S` seconds of compute, so that the cost of scheduling a
+chunk (pickling, a round trip to the worker, writing its Parquet file) is a
+small fraction of it, and each later chunk is a share of what is left, down
+to one flight at the end, so that the workers finish together.  Each worker
+process prepares itself once — it loads (or, after a source change,
+compiles) the compiled kernels by flying every controller for a few
+milliseconds — and then flies its chunks with the in-process runner
+(:func:`pmrac_mav.sim.runner.simulate`), one row per flight: the draw's
+parameters and every ``pmrac-mav sim --json`` key.
 
-The coordinating process writes each finished chunk at once
-(:func:`pmrac_mav.campaign.store.write_chunk`), so a kill at any instant
-loses only the chunks in flight; ``resume`` flies only what is missing.
+Persistence does not wait for the chunk: the worker sends each row the moment
+its flight ends (the local pool: a queue to the coordinating process; Dask: a
+worker event to the client's subscription), and the coordinator appends it to
+the campaign's journal at once (:class:`pmrac_mav.campaign.store.Journal`);
+the finished chunk then becomes a Parquet file.  A kill at any instant loses
+only the flights being flown; ``resume`` flies only what is missing.
 """
 
 from __future__ import annotations
@@ -22,15 +28,17 @@ import os
 import signal
 import socket
 import sys
+import threading
 import time
+import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from .spec import CampaignSpec, draw, flight_scenario
 from . import store
 
-CHUNK_TARGET_S = 2.0          # compute per chunk
-CHUNKS_PER_WORKER_MIN = 8     # at least this many chunks per worker (load balance at the end)
+CHUNK_TARGET_S = 2.0          # compute of the largest chunks
+GUIDED_SHARE = 2              # a chunk is 1/(GUIDED_SHARE x workers) of the flights left
 STEPS_PER_S_ESTIMATE = 8.0e5  # physics steps per second of one flight, for sizing chunks only
 IN_FLIGHT_PER_WORKER = 2      # chunks queued per worker (hides the round trip)
 READY_TIMEOUT_S = 900.0       # a worker's first start may compile the kernels (slow on a loaded machine)
@@ -38,6 +46,7 @@ DRAIN_TIMEOUT_S = 60.0        # Ctrl-C: longest wait for the chunks in flight
 WARM_S = 0.01                 # flight length of the per-worker warm-up
 
 _READY: set[str] = set()      # identities of the specs this process is ready for
+_SINK = None                  # local pool worker: the queue rows are streamed on
 
 
 # --------------------------------------------------------------------------- worker side
@@ -68,7 +77,9 @@ def prepare_worker(spec: CampaignSpec) -> float:
     return time.perf_counter() - t0
 
 
-def _pool_init(spec: CampaignSpec, ready) -> None:
+def _pool_init(spec: CampaignSpec, ready, sink=None) -> None:
+    global _SINK
+    _SINK = sink
     _die_with_parent()
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the coordinator handles Ctrl-C
     try:
@@ -82,7 +93,7 @@ def fly(spec: CampaignSpec, n: int, controller: str, values: dict | None = None)
     """Fly draw ``n`` with ``controller``; the campaign's row (never raises for a flight's own failure)."""
     from ..sim.runner import result_json, simulate
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.thread_time()
     values = draw(spec, n) if values is None else values
     row = {"campaign": spec.name, "identity": spec.identity, "draw": n, "controller": controller}
     row.update({k: v for k, v in values.items()})
@@ -96,6 +107,8 @@ def fly(spec: CampaignSpec, n: int, controller: str, values: dict | None = None)
     except Exception as exc:  # a flight that cannot be flown is a row with its reason, not a dead campaign
         row["error"] = f"{type(exc).__name__}: {exc}"[:500]
     row["flight_s"] = time.perf_counter() - t0
+    row["flight_cpu_s"] = time.thread_time() - c0
+    row["finished_unix_s"] = time.time()
     if row.get("error") is None:
         row["success"] = _success(spec, row)
         row["overhead_s"] = row["flight_s"] - row["wall_s"]
@@ -111,26 +124,51 @@ def _success(spec: CampaignSpec, row: dict) -> bool:
     return v is not None and v <= spec.success.max_peak_m
 
 
-def run_chunk(spec: CampaignSpec, tasks: list[tuple[int, str]]) -> tuple[list[dict], float, str]:
-    """Fly a chunk: (rows, seconds of compute, worker name)."""
+def _emit(stream: str, row: dict) -> None:
+    """Send one finished row to the coordinator now (local pool: the queue; Dask: a worker event)."""
+    if _SINK is not None:
+        _SINK.put((stream, row))
+        return
+    try:
+        from distributed import get_worker
+
+        get_worker().log_event(stream, row)
+    except (ImportError, ValueError):  # not in a Dask worker: the chunk's result carries the row
+        pass
+
+
+def run_chunk(spec: CampaignSpec, tasks: list[tuple[int, str]],
+              stream: str | None = None) -> tuple[list[dict], float, str]:
+    """Fly a chunk: (rows, seconds of compute, worker name); with ``stream``, each row is also sent on at once."""
     prepare_worker(spec)
     t0 = time.perf_counter()
+    worker = f"{socket.gethostname()}:{os.getpid()}"
     rows = []
     cache: dict[int, dict] = {}
     for n, ctrl in tasks:
         if n not in cache:
             cache = {n: draw(spec, n)}
-        rows.append(fly(spec, n, ctrl, dict(cache[n])))
-    worker = f"{socket.gethostname()}:{os.getpid()}"
-    for r in rows:
-        r["worker"] = worker
+        row = fly(spec, n, ctrl, dict(cache[n]))
+        row["worker"] = worker
+        rows.append(row)
+        if stream is not None:
+            _emit(stream, row)
     return rows, time.perf_counter() - t0, worker
 
 
 # --------------------------------------------------------------------------- planning
 def plan_chunks(spec: CampaignSpec, todo: list[tuple[int, str]], workers: int,
                 chunk_flights: int | None = None) -> list[list[tuple[int, str]]]:
-    """Group the flights to do into chunks (keeps a draw's controllers together when it can)."""
+    """Group the flights to do into chunks, in order (a fixed size if given, else guided self-scheduling).
+
+    Guided self-scheduling (Polychronopoulos & Kuck, 1987): each chunk takes
+    ``1 / (GUIDED_SHARE x workers)`` of the flights still unplanned, at most
+    :data:`CHUNK_TARGET_S` of estimated compute, at least one flight.  Chunks
+    are handed out in this order to whichever worker is free, so the big ones
+    go first and the last ones are single flights: the workers finish within
+    about one flight of each other, whatever the flights' lengths (a crash
+    ends a flight early).
+    """
     if not todo:
         return []
     size = chunk_flights or spec.chunk_flights
@@ -138,13 +176,13 @@ def plan_chunks(spec: CampaignSpec, todo: list[tuple[int, str]], workers: int,
         return [todo[i:i + size] for i in range(0, len(todo), size)]
     workers = max(1, workers)
     est = spec.duration_s * spec.base.physics_rate_hz / STEPS_PER_S_ESTIMATE
-    size = max(1, math.ceil(CHUNK_TARGET_S / max(est, 1e-6)))
-    size = min(size, max(1, math.ceil(len(todo) / (CHUNKS_PER_WORKER_MIN * workers))))
-    # a whole number of chunks per worker, of nearly equal sizes: no worker is left with one more at the end
-    n = math.ceil(len(todo) / size)
-    n = min(len(todo), math.ceil(n / workers) * workers)
-    bounds = [round(i * len(todo) / n) for i in range(n + 1)]
-    return [todo[bounds[i]:bounds[i + 1]] for i in range(n)]
+    biggest = max(1, math.ceil(CHUNK_TARGET_S / max(est, 1e-6)))
+    chunks, i = [], 0
+    while i < len(todo):
+        n = min(biggest, max(1, math.ceil((len(todo) - i) / (GUIDED_SHARE * workers))))
+        chunks.append(todo[i:i + n])
+        i += n
+    return chunks
 
 
 def missing_flights(spec: CampaignSpec, done: set) -> list[tuple[int, str]]:
@@ -163,8 +201,12 @@ class LocalBackend:
         ctx = mp.get_context("spawn")
         ready = ctx.Queue() if wait_ready else None
         self.workers = workers
+        self._sink = ctx.Queue()
+        self._handlers: dict = {}
+        self._reader = threading.Thread(target=self._read_sink, name="campaign-rows", daemon=True)
+        self._reader.start()
         self.pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_pool_init,
-                                        initargs=(spec, ready))
+                                        initargs=(spec, ready, self._sink))
         self.spec = spec
         self.description = f"local pool, {workers} worker process{'es' if workers > 1 else ''}"
         if wait_ready:
@@ -188,8 +230,32 @@ class LocalBackend:
                 f.result()
         self.startup_s = time.perf_counter() - t0
 
-    def submit(self, tasks):
-        return self.pool.submit(run_chunk, self.spec, tasks)
+    def _read_sink(self) -> None:
+        while True:
+            try:
+                item = self._sink.get()
+            except (EOFError, OSError):
+                return
+            if item is None:
+                return
+            stream, row = item
+            handler = self._handlers.get(stream)
+            if handler is not None:
+                try:
+                    handler(row)
+                except Exception as exc:  # a row that cannot be journaled still arrives with its chunk
+                    print(f"pmrac-mav: warning: streamed row not journaled ({type(exc).__name__}: {exc})",
+                          file=sys.stderr)
+
+    def subscribe(self, stream: str, handler) -> None:
+        """Call ``handler(row)`` for every row streamed on ``stream`` (from the reader thread)."""
+        self._handlers[stream] = handler
+
+    def unsubscribe(self, stream: str) -> None:
+        self._handlers.pop(stream, None)
+
+    def submit(self, tasks, stream=None):
+        return self.pool.submit(run_chunk, self.spec, tasks, stream)
 
     def wait(self, pending):
         from concurrent.futures import FIRST_COMPLETED, wait
@@ -211,6 +277,11 @@ class LocalBackend:
 
     def close(self, cancel=False):
         self.pool.shutdown(wait=not cancel, cancel_futures=cancel)
+        try:
+            self._sink.put(None)
+        except (OSError, ValueError):
+            pass
+        self._reader.join(timeout=5.0)
 
 
 class SchedulerUnreachable(Exception):
@@ -249,8 +320,18 @@ class DaskBackend:
             self.client.run(prepare_worker, spec)
         self.startup_s = time.perf_counter() - t0
 
-    def submit(self, tasks):
-        return self.client.submit(run_chunk, self.spec_future, tasks, pure=False)
+    def subscribe(self, stream: str, handler) -> None:
+        """Call ``handler(row)`` for every row the workers log as event ``stream`` (client's event loop)."""
+        self.client.subscribe_topic(stream, lambda event: handler(event[1]))
+
+    def unsubscribe(self, stream: str) -> None:
+        try:
+            self.client.unsubscribe_topic(stream)
+        except (KeyError, ValueError):
+            pass
+
+    def submit(self, tasks, stream=None):
+        return self.client.submit(run_chunk, self.spec_future, tasks, stream, pure=False)
 
     def wait(self, pending):
         from distributed import wait
@@ -287,16 +368,21 @@ class RunStats:
     chunks: int = 0
     errors: int = 0
     wall_s: float = 0.0
-    compute_s: float = 0.0
+    compute_s: float = 0.0        # seconds the workers spent flying (sum of the flights' flight_s)
+    compute_cpu_s: float = 0.0    # CPU seconds of those flights (their threads' CPU time)
+    chunk_s: float = 0.0          # seconds the workers spent in chunks (the flights + sending rows)
+    chunk_s_max: float = 0.0      # the longest chunk (what a kill could lose without the journal)
     flight_loop_s: float = 0.0
     workers: int = 0
     backend: str = ""
     files: list = field(default_factory=list)
     worker_names: set = field(default_factory=set)
+    streamed: int = 0             # rows journaled from the stream (the rest: from their chunk's result)
+    persist_latency_s: list = field(default_factory=list)   # flight end in the worker -> its journal line
 
     @property
     def scheduling_share(self) -> float | None:
-        """1 - (compute in the workers) / (workers x wall): what scheduling, I/O and idling cost."""
+        """1 - (flight compute in the workers) / (workers x wall): what scheduling, I/O and idling cost."""
         if self.wall_s <= 0 or not self.workers:
             return None
         return 1.0 - self.compute_s / (self.workers * self.wall_s)
@@ -314,21 +400,31 @@ def _progress(total, initial, quiet):
 
 
 def run(spec: CampaignSpec, out: Path, backend, todo: list[tuple[int, str]], *, chunk_flights: int | None = None,
-        quiet: bool = False, already: int = 0) -> RunStats:
-    """Fly ``todo`` on ``backend``, writing each finished chunk under ``out``; returns the statistics."""
+        quiet: bool = False, already: int = 0, stream: bool = True) -> RunStats:
+    """Fly ``todo`` on ``backend``: each flight journaled when it ends (``stream``), each chunk a Parquet file."""
     chunks = plan_chunks(spec, todo, backend.workers, chunk_flights)
     st = RunStats(flights_total=already + len(todo), flights_before=already, workers=backend.workers,
                   backend=backend.description)
     bar = _progress(st.flights_total, already, quiet)
     window = max(2, IN_FLIGHT_PER_WORKER * backend.workers)
+    journal = store.Journal(out)
+    topic = f"pmrac-campaign-{uuid.uuid4().hex}" if stream else None
+    if topic is not None:
+        backend.subscribe(topic, journal.append)
     t0 = time.perf_counter()
     pending = {}
     nxt = 0
     def save(fut):
-        rows, compute_s, worker = backend.result(fut)
+        rows, chunk_s, worker = backend.result(fut)
+        for r in rows:                   # rows whose streamed copy has not arrived (yet): from the result
+            journal.append(r, streamed=False)
         st.files.append(store.write_chunk(out, rows))
+        journal.sync()
         st.chunks += 1
-        st.compute_s += compute_s
+        st.chunk_s += chunk_s
+        st.chunk_s_max = max(st.chunk_s_max, chunk_s)
+        st.compute_s += sum(r.get("flight_s") or 0.0 for r in rows)
+        st.compute_cpu_s += sum(r.get("flight_cpu_s") or 0.0 for r in rows)
         st.worker_names.add(worker)
         st.flights_done += len(rows)
         st.errors += sum(1 for r in rows if r.get("error") is not None)
@@ -338,14 +434,16 @@ def run(spec: CampaignSpec, out: Path, backend, todo: list[tuple[int, str]], *, 
             if st.errors:
                 bar.set_postfix(errors=st.errors, refresh=False)
 
+    finished = False
     try:
         while nxt < len(chunks) or pending:
             while nxt < len(chunks) and len(pending) < window:
-                pending[backend.submit(chunks[nxt])] = nxt
+                pending[backend.submit(chunks[nxt], topic)] = nxt
                 nxt += 1
             for fut in backend.wait(pending):
                 pending.pop(fut)
                 save(fut)
+        finished = True
     except KeyboardInterrupt:
         # Ctrl-C: drop the queued chunks, keep the ones being flown (a second Ctrl-C drops them too)
         try:
@@ -364,6 +462,18 @@ def run(spec: CampaignSpec, out: Path, backend, todo: list[tuple[int, str]], *, 
         backend.close(cancel=True)
         raise
     finally:
+        if topic is not None:
+            backend.unsubscribe(topic)
+        journal.close()
+        st.streamed = len(journal.latency_s)
+        st.persist_latency_s = journal.latency_s
+        try:
+            if finished:
+                journal.remove()              # every row it holds is in the Parquet dataset now
+            else:
+                store.compact_journals(out)   # interrupted: the journal's extra rows become a Parquet file
+        except OSError as exc:  # the next run compacts it instead
+            print(f"pmrac-mav: warning: journal {journal.path} left in place ({exc})", file=sys.stderr)
         st.wall_s = time.perf_counter() - t0
         if bar is not None:
             bar.close()
@@ -397,6 +507,7 @@ def prepare_out(spec: CampaignSpec, out: Path, resume: bool) -> tuple[list, int]
     m = check_out(spec, out, resume)
     store.write_manifest(out, spec)   # rewritten: the controllers or draws may have grown
     store.clean_temporaries(out)
+    store.compact_journals(out)       # the flights a killed run journaled after its last Parquet file
     done = store.done_flights(out) if m is not None else set()
     todo = missing_flights(spec, done)
     return todo, spec.n_flights - len(todo)

@@ -1,34 +1,51 @@
-"""The results of a campaign on disk: a Parquet dataset that a kill cannot corrupt.
+"""The results of a campaign on disk: every finished flight at once, in a dataset a kill cannot corrupt.
 
 Layout of a campaign directory::
 
     DIR/campaign.json          what was flown: spec path, spec text, identity hash, controllers
-    DIR/results/*.parquet      one file per finished chunk of flights, one row per flight
+    DIR/results/*.parquet      the dataset: one row per flight (one file per finished chunk)
+    DIR/journal/*.jsonl        flights finished since the last Parquet file (one JSON line each)
     DIR/corrupt/               files found unreadable (kept for inspection, not read)
 
-A chunk's file is written under a hidden temporary name, flushed to disk
-(``fsync``) and renamed into place (atomic on POSIX), so at any instant the
-dataset holds only complete files: a kill loses at most the flights still in
-flight, and a half-written temporary file is never read (it is deleted on the
+Two layers.  The **journal** takes each flight the moment its worker finishes
+it: the worker streams the row to the coordinating process (a queue of the
+local pool; a Dask event), which appends it as one JSON line with one
+``write`` system call (no user-space buffer), so a kill of any process at any
+instant (SIGKILL included) loses only the flights still being flown.  The
+**Parquet dataset** takes the rows of each finished chunk: written under a
+hidden temporary name, flushed to disk (``fsync``) and renamed into place
+(atomic on POSIX), so it only ever holds complete files; the journal is
+``fsync``ed at the same moments.  A power failure can therefore lose at most
+the journal lines written since the last finished chunk.  When a run ends
+(or the next run starts after a kill) the journal's rows that are not in the
+dataset yet are written as one more Parquet file and the journal is removed
+(:func:`compact_journals`).  Readers (:func:`done_flights`,
+:func:`read_results`, ``campaign report``, ``--resume``) see both layers, a
+torn last journal line (a kill in the middle of a ``write``) is skipped.
+
+A half-written temporary Parquet file is never read (it is deleted on the
 next run).  A file that cannot be read anyway (damaged by something else) is
 moved to ``DIR/corrupt/`` with a warning and its flights are flown again by
 ``--resume``; ``DIR/results`` stays a clean dataset for
-``pyarrow.parquet.read_table``.  Rows whose flight raised an error carry the message in
-``error``; ``--resume`` flies those again too, and readers keep, for each
-(draw, controller), the last good row.
+``pyarrow.parquet.read_table``.  Rows whose flight raised an error carry the
+message in ``error``; ``--resume`` flies those again too, and readers keep,
+for each (draw, controller), the last good row.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import os
 import sys
+import threading
 import time
 import uuid
 from pathlib import Path
 
 MANIFEST = "campaign.json"
 RESULTS = "results"
+JOURNAL = "journal"
 CORRUPT = "corrupt"
 FORMAT = 1
 
@@ -185,8 +202,7 @@ def _read_file(pq, f: Path, columns=None):
         return None
 
 
-def done_flights(out: Path) -> set[tuple[int, str]]:
-    """(draw, controller) pairs that have a good row on disk."""
+def _parquet_done(out: Path) -> set[tuple[int, str]]:
     pa, pq = _pa()
     done: set[tuple[int, str]] = set()
     for f in result_files(out):
@@ -200,10 +216,23 @@ def done_flights(out: Path) -> set[tuple[int, str]]:
     return done
 
 
+def done_flights(out: Path) -> set[tuple[int, str]]:
+    """(draw, controller) pairs that have a good row on disk (Parquet dataset or journal)."""
+    done = _parquet_done(out)
+    done.update((int(r["draw"]), r["controller"]) for r in journal_rows(out) if r.get("error") is None)
+    return done
+
+
 def read_results(out: Path):
-    """All rows as one pyarrow table, one row per (draw, controller): the last good one."""
+    """All rows as one pyarrow table, one row per (draw, controller): the last good one.
+
+    Includes the journal's rows (flights finished after the last Parquet file of a killed run).
+    """
     pa, pq = _pa()
     tables = [t for t in (_read_file(pq, f) for f in result_files(out)) if t is not None and t.num_rows]
+    pending = journal_rows(out)
+    if pending:
+        tables.append(rows_table(pending))
     if not tables:
         return None
     table = pa.concat_tables(tables, promote_options="permissive")
@@ -217,3 +246,123 @@ def read_results(out: Path):
             keep[k] = i   # the last good row wins; an error row only replaces an error row
     idx = sorted(keep.values(), key=lambda i: (draws[i], ctrls[i]))
     return table.take(pa.array(idx, type=pa.int64()))
+
+
+# --------------------------------------------------------------------------- the journal
+def _json_default(v):
+    item = getattr(v, "item", None)          # numpy scalars
+    if callable(item):
+        return item()
+    tolist = getattr(v, "tolist", None)      # numpy arrays
+    if callable(tolist):
+        return tolist()
+    raise TypeError(f"{type(v).__name__} is not JSON serialisable")
+
+
+class Journal:
+    """Append-only JSON-lines file of finished flights (module docstring): one ``write`` per flight.
+
+    :meth:`append` is thread-safe (rows arrive from a queue reader thread or the Dask client's
+    event loop, and from the coordinator's main thread) and writes each (draw, controller) once.
+    ``latency_s`` collects, for rows that carry ``finished_unix_s``, the time from the end of the
+    flight in its worker to its line in this file.
+    """
+
+    def __init__(self, out: Path):
+        d = Path(out) / JOURNAL
+        d.mkdir(parents=True, exist_ok=True)
+        self.path = d / f"{time.strftime('%Y%m%dT%H%M%S', time.gmtime())}-{uuid.uuid4().hex[:8]}.jsonl"
+        self._fd: int | None = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
+        _fsync_dir(d)
+        self._lock = threading.Lock()
+        self.keys: set[tuple[int, str]] = set()
+        self.latency_s: list[float] = []
+        self.rows = 0
+
+    def append(self, row: dict, streamed: bool = True) -> bool:
+        """Write ``row`` unless its (draw, controller) is in already; False if it was (or the journal is closed)."""
+        key = (int(row["draw"]), row["controller"])
+        line = (json.dumps(row, default=_json_default, separators=(",", ":")) + "\n").encode()
+        with self._lock:
+            if self._fd is None or key in self.keys:
+                return False
+            os.write(self._fd, line)
+            self.keys.add(key)
+            self.rows += 1
+            t = row.get("finished_unix_s")
+            if streamed and isinstance(t, float) and math.isfinite(t):
+                self.latency_s.append(time.time() - t)
+        return True
+
+    def sync(self) -> None:
+        with self._lock:
+            if self._fd is not None:
+                os.fsync(self._fd)
+
+    def close(self) -> None:
+        with self._lock:
+            if self._fd is not None:
+                try:
+                    os.fsync(self._fd)
+                finally:
+                    os.close(self._fd)
+                    self._fd = None
+
+    def remove(self) -> None:
+        """Delete the (closed) journal file: for when every row it holds is in the Parquet dataset."""
+        self.close()
+        self.path.unlink(missing_ok=True)
+        _fsync_dir(self.path.parent)
+
+
+def journal_files(out: Path) -> list[Path]:
+    d = Path(out) / JOURNAL
+    return sorted(d.glob("*.jsonl")) if d.is_dir() else []
+
+
+def journal_rows(out: Path) -> list[dict]:
+    """Every complete line of every journal file (a torn line, from a kill mid-write, is skipped)."""
+    rows = []
+    for f in journal_files(out):
+        try:
+            data = f.read_bytes()
+        except OSError:
+            continue
+        for line in data.split(b"\n"):
+            if not line.strip():
+                continue
+            try:
+                r = json.loads(line)
+            except ValueError:
+                continue
+            if isinstance(r, dict) and "draw" in r and "controller" in r:
+                rows.append(r)
+    return rows
+
+
+def compact_journals(out: Path) -> Path | None:
+    """Move the journal's rows that the Parquet dataset lacks into one Parquet file; remove the journal.
+
+    Returns the new file (None if there was nothing to add).  Safe at any instant: the Parquet file is
+    complete (fsynced, renamed) before any journal file is removed, and readers skip a row the dataset
+    has twice (the last good one wins).
+    """
+    files = journal_files(out)
+    if not files:
+        return None
+    have = _parquet_done(out)
+    rows, seen = [], set()
+    for r in reversed(journal_rows(out)):            # the last line of a (draw, controller) wins
+        key = (int(r["draw"]), r["controller"])
+        if key in seen or key in have:
+            continue
+        seen.add(key)
+        rows.append(r)
+    new = write_chunk(out, rows[::-1]) if rows else None
+    for f in files:
+        try:
+            f.unlink()
+        except OSError:
+            pass
+    _fsync_dir(Path(out) / JOURNAL)
+    return new
