@@ -87,7 +87,8 @@ def test_mavlink_commands_on_the_wire():
     names = [m.get_type() for m in sent]
     assert names == ["SET_ACTUATOR_CONTROL_TARGET", "NAMED_VALUE_FLOAT", "SET_ATTITUDE_TARGET",
                      "NAMED_VALUE_FLOAT", "COMMAND_LONG", "COMMAND_LONG"]  # estimates paced, one per setpoint
-    sp, _, rt, _, mode, rate = sent
+    sp, est1, rt, est2, mode, rate = sent
+    assert (est1.name, est2.name) == ("lam_hat_1", "lam_hat_2") and est1.value == pytest.approx(0.9)
     assert sp.time_usec == 4_000 and sp.controls[:3] == [-1.0, 0.0, 1.0] and math.isnan(sp.controls[3])
     assert rt.type_mask == 128 and rt.time_boot_ms == 8 and rt.thrust == pytest.approx(0.55)
     assert (rt.body_roll_rate, rt.body_yaw_rate) == (pytest.approx(0.1), pytest.approx(0.3))
@@ -331,3 +332,33 @@ def test_rates_output_sends_body_rates_and_collective_thrust_with_allocation_ada
     assert last.rates[0] < -0.1 and all(math.isfinite(r) for r in last.rates)
     np.testing.assert_allclose(ctrl.estimates().lambda_hat, np.ones(4), atol=1e-9)  # adaptive allocation off
     assert layers_for("rates-mavlink") == ["position (P-MRAC: disturbance estimate)", "attitude"]
+
+
+class _Capture:
+    """A transport that keeps what is sent (send side only)."""
+
+    def __init__(self):
+        self.sent = []
+
+    def send_nowait(self, msg):
+        self.sent.append(msg)
+
+    def set_receiver(self, fn):
+        pass
+
+
+def test_estimates_coalesce_so_every_name_gets_its_turn():
+    """More names per set than setpoints between two sets: a waiting name takes the newer value in place,
+    the rest of the queue keeps its order, so no name is starved (the tail of a long set is not dropped)."""
+    link = MavlinkAutopilot(_Capture(), actuator_range="symmetric")
+    link.target_system = 1
+    names = [f"v{i}" for i in range(6)]
+    seen = []
+    for k in range(6):
+        link.send(EstimateValues(1_000 * k, tuple((n, float(k)) for n in names)))
+        for _ in range(2):                                          # two setpoints per set of six names
+            link.send(MotorCommand(1_000 * k, (0.5, 0.5, 0.5, 0.5)))
+        seen += [(m.name, m.value) for m in link.transport.sent if m.get_type() == "NAMED_VALUE_FLOAT"]
+        link.transport.sent.clear()
+    assert [n for n, _ in seen] == (names * 2)[:12]                  # round robin over all six names
+    assert seen[-1] == ("v5", 5.0)                                   # with the newest value of each

@@ -57,6 +57,7 @@ from . import execute as ex
 
 TARGETS = {"local_efficiency": (0.90, ">="), "dask_efficiency": (0.80, ">="),
            "overhead_median_ms": (10.0, "<="), "outside_kernel_median_ms": (10.0, "<="),
+           "outside_kernel_cpu_median_ms": (10.0, "<="),
            "scheduling_share_local": (0.05, "<="),
            "scheduling_share_dask": (0.05, "<="), "full_spec_s": (300.0, "<="),
            "projected_full_s": (300.0, "<=")}
@@ -110,6 +111,7 @@ def _round(st, cpu) -> dict:
     return {"wall_s": st.wall_s, "cpu_s": cpu, "chunks": st.chunks, "scheduling_share": st.scheduling_share,
             "scheduling_share_cpu": 1.0 - st.compute_cpu_s / cpu if cpu > 0 else None,
             "largest_chunk_s": st.chunk_s_max, "streamed_rows": st.streamed, "rows": st.flights_done,
+            "idle": st.idle_breakdown(),
             "persist_latency_ms": _ms(st.persist_latency_s)}
 
 
@@ -136,7 +138,7 @@ def run_bench(spec_path=None, draws: int = 40, dask: bool = True, full: bool = F
     ex.prepare_worker(spec)
     res["warmup_s"] = time.perf_counter() - t
     runs: dict[str, list] = {"serial": [], "local": [], "dask": []}
-    over, outside = [], []
+    over, outside, outside_cpu = [], [], []
     with contextlib.ExitStack() as stack:
         local = ex.LocalBackend(spec, workers)
         stack.callback(local.close)
@@ -160,6 +162,7 @@ def run_bench(spec_path=None, draws: int = 40, dask: bool = True, full: bool = F
             good = [r for r in rows if r.get("error") is None]
             over += [1e3 * r["overhead_s"] for r in good]
             outside += [1e3 * (r["flight_s"] - r["kernel_s"]) for r in good]
+            outside_cpu += [1e3 * (r["flight_cpu_s"] - r["kernel_cpu_s"]) for r in good]
             runs["local"].append(_round(*_parallel(spec, local, todo, "local", list(local.pool._processes))))
             if dask_b is not None:
                 runs["dask"].append(_round(*_parallel(spec, dask_b, todo, "dask", dask_pids)))
@@ -179,6 +182,7 @@ def run_bench(spec_path=None, draws: int = 40, dask: bool = True, full: bool = F
     res["overhead_ms"] = {"median": float(np.median(over)), "p95": float(np.percentile(over, 95)),
                           "max": float(over.max())}
     res["outside_kernel_ms"] = dict(_ms(np.array(outside) / 1e3), flights=len(outside))
+    res["outside_kernel_cpu_ms"] = _ms(np.array(outside_cpu) / 1e3)
     best = {k: min(v, key=lambda r: r["wall_s"]) for k, v in runs.items() if v}
     t1, cpu1 = best["serial"]["wall_s"], min(r["cpu_s"] for r in runs["serial"])
     res["serial"] = dict(best["serial"], flights_per_s=len(todo) / t1, rounds=runs["serial"])
@@ -221,6 +225,7 @@ def run_bench(spec_path=None, draws: int = 40, dask: bool = True, full: bool = F
 def _targets(res: dict) -> dict:
     vals = {"local_efficiency": res["local"]["efficiency"], "overhead_median_ms": res["overhead_ms"]["median"],
             "outside_kernel_median_ms": res["outside_kernel_ms"]["median"],
+            "outside_kernel_cpu_median_ms": res["outside_kernel_cpu_ms"]["median"],
             "scheduling_share_local": res["local"]["scheduling_share"], "projected_full_s": res["projected_full_s"]}
     d = res.get("dask") or {}
     if "efficiency" in d:
@@ -235,12 +240,18 @@ def _targets(res: dict) -> dict:
     return out
 
 
+def _idle_text(idle: dict | None) -> str:
+    if not idle:
+        return ""
+    return ("; not flying: " + ", ".join(f"{k.replace('_', '-')} {100 * v:.1f} %" for k, v in idle.items()))
+
+
 def _parallel_line(label: str, r: dict, startup: str) -> str:
     rounds = ", ".join(f"{100 * x:.1f}" for x in r["scheduling_share_per_round"])
     return (f"{label} {r['wall_s']:7.2f} s  {r['flights_per_s']:6.2f} flights/s  efficiency {100 * r['efficiency']:.1f} %"
             f"  scheduling {100 * r['scheduling_share']:.1f} % (rounds {rounds} %; CPU form, best "
-            f"{100 * r['scheduling_share_cpu_best']:.1f} %)  ({r['chunks']} chunks; {startup} {r['startup_s']:.1f} s, "
-            f"excluded); CPU-time efficiency {100 * r['cpu_efficiency']:.1f} %")
+            f"{100 * r['scheduling_share_cpu_best']:.1f} %{_idle_text(r.get('idle'))})  ({r['chunks']} chunks; "
+            f"{startup} {r['startup_s']:.1f} s, excluded); CPU-time efficiency {100 * r['cpu_efficiency']:.1f} %")
 
 
 def format_bench(res: dict) -> str:
@@ -261,7 +272,9 @@ def format_bench(res: dict) -> str:
          f"timed loop)",
          f"per-flight time outside the compiled kernel (flight_s - kernel_s): median "
          f"{res['outside_kernel_ms']['median']:.2f} ms, p95 {res['outside_kernel_ms']['p95']:.2f} ms "
-         f"({res['outside_kernel_ms']['flights']} flights; a whole flight: median {res['flight_ms']['median']:.1f} ms)",
+         f"({res['outside_kernel_ms']['flights']} flights; a whole flight: median {res['flight_ms']['median']:.1f} ms); "
+         f"in CPU time (flight_cpu_s - kernel_cpu_s): median {res['outside_kernel_cpu_ms']['median']:.2f} ms, "
+         f"p95 {res['outside_kernel_cpu_ms']['p95']:.2f} ms",
          _parallel_line(f"local pool, {lo['workers']} workers:       ", lo, "start-up")]
     d = res.get("dask") or {}
     if "efficiency" in d:
@@ -284,8 +297,8 @@ def format_bench(res: dict) -> str:
     for k, t in (res.get("tradeoff") or {}).items():
         for name, r in t.items():
             L.append(f"trade-off, {k}, {name.replace('_', ' ')}: {r['wall_s']:.2f} s, {r['chunks']} chunks, "
-                     f"scheduling {100 * r['scheduling_share']:.1f} % (CPU form {100 * r['scheduling_share_cpu']:.1f} %)"
-                     f", longest chunk {r['largest_chunk_s']:.2f} s")
+                     f"scheduling {100 * r['scheduling_share']:.1f} % (CPU form {100 * r['scheduling_share_cpu']:.1f} %"
+                     f"{_idle_text(r.get('idle'))}), longest chunk {r['largest_chunk_s']:.2f} s")
     L.append(f"whole spec ({res['full_spec_flights']} flights) at the 2-worker rate: {res['projected_full_s']:.0f} s "
              f"(projected)")
     if "full" in res:

@@ -103,6 +103,7 @@ def fly(spec: CampaignSpec, n: int, controller: str, values: dict | None = None)
         j = result_json(res)
         j.pop("controller", None)
         row.update(j)
+        row["kernel_cpu_s"] = res.kernel_cpu_s
         row["error"] = None
     except Exception as exc:  # a flight that cannot be flown is a row with its reason, not a dead campaign
         row["error"] = f"{type(exc).__name__}: {exc}"[:500]
@@ -379,6 +380,37 @@ class RunStats:
     worker_names: set = field(default_factory=set)
     streamed: int = 0             # rows journaled from the stream (the rest: from their chunk's result)
     persist_latency_s: list = field(default_factory=list)   # flight end in the worker -> its journal line
+    t_start_unix: float = 0.0
+    t_end_unix: float = 0.0
+    _timeline: dict = field(default_factory=dict)  # worker -> [first flight start, last flight end, gaps s]
+
+    def add_flights(self, worker: str, rows: list) -> None:
+        """Account a finished chunk's flights on its worker's timeline (a worker flies one chunk at a time)."""
+        tl = self._timeline.setdefault(worker, [math.inf, None, 0.0])
+        for r in rows:
+            end, dur = r.get("finished_unix_s"), r.get("flight_s")
+            if end is None or dur is None:
+                continue
+            start = end - dur
+            tl[0] = min(tl[0], start)
+            if tl[1] is not None and start > tl[1]:
+                tl[2] += start - tl[1]
+            tl[1] = end if tl[1] is None else max(tl[1], end)
+
+    def idle_breakdown(self) -> dict | None:
+        """Where the workers' time that was not flying went, as shares of workers x wall: before their first
+        flight (``lead_in``), between flights (``between``: round trips, a chunk's set-up and its rows), after
+        their last flight (``tail``: waiting for the others), and ``unused`` (worker slots that flew nothing).
+        From the wall clocks of the workers and this process: exact on one machine."""
+        span = self.t_end_unix - self.t_start_unix
+        if span <= 0 or not self.workers:
+            return None
+        tls = [t for t in self._timeline.values() if t[1] is not None]
+        total = self.workers * span
+        return {"lead_in": sum(max(0.0, t[0] - self.t_start_unix) for t in tls) / total,
+                "between": sum(t[2] for t in tls) / total,
+                "tail": sum(max(0.0, self.t_end_unix - t[1]) for t in tls) / total,
+                "unused": max(0, self.workers - len(tls)) * span / total}
 
     @property
     def scheduling_share(self) -> float | None:
@@ -412,6 +444,7 @@ def run(spec: CampaignSpec, out: Path, backend, todo: list[tuple[int, str]], *, 
     if topic is not None:
         backend.subscribe(topic, journal.append)
     t0 = time.perf_counter()
+    st.t_start_unix = time.time()
     pending = {}
     nxt = 0
     def save(fut):
@@ -426,6 +459,7 @@ def run(spec: CampaignSpec, out: Path, backend, todo: list[tuple[int, str]], *, 
         st.compute_s += sum(r.get("flight_s") or 0.0 for r in rows)
         st.compute_cpu_s += sum(r.get("flight_cpu_s") or 0.0 for r in rows)
         st.worker_names.add(worker)
+        st.add_flights(worker, rows)
         st.flights_done += len(rows)
         st.errors += sum(1 for r in rows if r.get("error") is not None)
         st.flight_loop_s += sum(r.get("wall_s") or 0.0 for r in rows)
@@ -475,6 +509,7 @@ def run(spec: CampaignSpec, out: Path, backend, todo: list[tuple[int, str]], *, 
         except OSError as exc:  # the next run compacts it instead
             print(f"pmrac-mav: warning: journal {journal.path} left in place ({exc})", file=sys.stderr)
         st.wall_s = time.perf_counter() - t0
+        st.t_end_unix = time.time()
         if bar is not None:
             bar.close()
     return st

@@ -58,7 +58,7 @@ from __future__ import annotations
 import asyncio
 import enum
 import math
-from collections import Counter, deque
+from collections import Counter
 from typing import Callable, NamedTuple
 
 from .transport import (
@@ -271,7 +271,10 @@ class MavlinkAutopilot(AutopilotLink):
         self.actuator_group = int(actuator_group)
         self.symmetric = actuator_range == "symmetric"
         self.heartbeat_period_s = float(heartbeat_period_s)
-        self._estimates: deque = deque()
+        # estimates waiting to be sent, one per setpoint: name -> (time ms, value); a newer value of a
+        # name still waiting replaces it in place, so every name gets its turn even when a set has more
+        # names than there are setpoints between two sets
+        self._estimates: dict[str, tuple[int, float]] = {}
         self._hb_task: asyncio.Task | None = None
         self._att_cls = M.MAVLink_set_actuator_control_target_message
         self._zeros4 = [0.0] * 4
@@ -382,22 +385,28 @@ class MavlinkAutopilot(AutopilotLink):
             tr.send_nowait(self._att_cls(item.t_us, self.actuator_group, target, AUTOPILOT_COMPONENT_ID,
                                          controls + self._zeros4))
             if self._estimates:  # one estimate per setpoint: no burst in the control path
-                tr.send_nowait(self._estimates.popleft())
+                tr.send_nowait(self._next_estimate())
         elif type(item) is RatesThrustCommand:
             r = item.rates
             tr.send_nowait(M.MAVLink_set_attitude_target_message(
                 int(item.t_us // 1000) & 0xFFFFFFFF, target, AUTOPILOT_COMPONENT_ID, ATTITUDE_TARGET_IGNORE_ATTITUDE,
                 [1.0, 0.0, 0.0, 0.0], float(r[0]), float(r[1]), float(r[2]), float(item.thrust)))
             if self._estimates:
-                tr.send_nowait(self._estimates.popleft())
+                tr.send_nowait(self._next_estimate())
         elif type(item) is Command:
             tr.send_nowait(self.command_message(item))
         elif type(item) is EstimateValues:
             t_ms = int(item.t_us // 1000) & 0xFFFFFFFF
-            self._estimates = deque(M.MAVLink_named_value_float_message(t_ms, name.encode("ascii"), float(v))
-                                    for name, v in item.values)
+            for name, v in item.values:
+                self._estimates[name] = (t_ms, float(v))
         else:
             raise TypeError(f"cannot send {type(item).__name__} to an autopilot")
+
+    def _next_estimate(self):
+        """The NAMED_VALUE_FLOAT of the oldest waiting estimate (removed from the queue)."""
+        name = next(iter(self._estimates))
+        t_ms, v = self._estimates.pop(name)
+        return M.MAVLink_named_value_float_message(t_ms, name.encode("ascii"), v)
 
     def command_message(self, cmd: Command):
         """The COMMAND_LONG of a :class:`Command` (``confirmation`` = attempt - 1)."""

@@ -256,33 +256,56 @@ def _param(name: str, value) -> bytes:
 # ------------------------------------------------------------- flight-log topics
 _NED, _FRD, _ROT = ("n", "e", "d"), ("x", "y", "z"), ("1", "2", "3", "4")
 
-FLIGHT_TOPICS: tuple[tuple[str, tuple[tuple[str, str, tuple[str, ...]], ...]], ...] = (
-    ("vehicle_local_position", (("x", "float", ("pos_n",)), ("y", "float", ("pos_e",)),
-                                ("z", "float", ("pos_d",)), ("vx", "float", ("vel_n",)),
-                                ("vy", "float", ("vel_e",)), ("vz", "float", ("vel_d",)))),
-    ("vehicle_local_position_setpoint", (("x", "float", ("ref_n",)), ("y", "float", ("ref_e",)),
-                                         ("z", "float", ("ref_d",)))),
-    ("pmrac_attitude", (("roll", "float", ("roll",)), ("pitch", "float", ("pitch",)),
-                        ("yaw", "float", ("yaw",)))),
-    ("pmrac_thrust", (("cmd", "float", tuple(f"thrust_cmd_{i}" for i in _ROT)),
-                      ("act", "float", tuple(f"thrust_act_{i}" for i in _ROT)),
-                      ("saturated", "uint8_t", ("saturated",)))),
-    ("pmrac_estimates", (("lambda_hat", "float", tuple(f"lambda_hat_{i}" for i in _ROT)),
-                         ("theta_d_pos", "float", tuple(f"theta_d_pos_{a}" for a in _NED)),
-                         ("theta_d_att", "float", tuple(f"theta_d_att_{a}" for a in _FRD)),
-                         ("e_pos", "float", tuple(f"e_pos_{a}" for a in _NED)),
-                         ("e_att", "float", tuple(f"e_att_{a}" for a in _FRD)))),
-    ("pmrac_truth", (("lambda_true", "float", tuple(f"lambda_true_{i}" for i in _ROT)),
-                     ("wind", "float", tuple(f"wind_{a}" for a in _NED)))),
-)
-"""Topic -> fields (name, type, flight-log columns; several columns make an array field)."""
+
+def flight_topics(rotors=_ROT) -> tuple[tuple[str, tuple[tuple[str, str, tuple[str, ...]], ...]], ...]:
+    """Topic -> fields (name, type, flight-log columns; several columns make an array field), for a
+    vehicle whose per-rotor columns are named by ``rotors`` ("1".."n")."""
+    def per_rotor(prefix):
+        return tuple(f"{prefix}_{i}" for i in rotors)
+
+    return (
+        ("vehicle_local_position", (("x", "float", ("pos_n",)), ("y", "float", ("pos_e",)),
+                                    ("z", "float", ("pos_d",)), ("vx", "float", ("vel_n",)),
+                                    ("vy", "float", ("vel_e",)), ("vz", "float", ("vel_d",)))),
+        ("vehicle_local_position_setpoint", (("x", "float", ("ref_n",)), ("y", "float", ("ref_e",)),
+                                             ("z", "float", ("ref_d",)))),
+        ("pmrac_attitude", (("roll", "float", ("roll",)), ("pitch", "float", ("pitch",)),
+                            ("yaw", "float", ("yaw",)))),
+        ("vehicle_angular_velocity", (("xyz", "float", ("rate_x", "rate_y", "rate_z")),)),
+        ("pmrac_thrust", (("cmd", "float", per_rotor("thrust_cmd")),
+                          ("act", "float", per_rotor("thrust_act")),
+                          ("saturated", "uint8_t", ("saturated",)))),
+        ("pmrac_estimates", (("lambda_hat", "float", per_rotor("lambda_hat")),
+                             ("collective_hat", "float", ("collective_hat",)),
+                             ("pattern_hat", "float", per_rotor("pattern_hat")),
+                             ("theta_d_pos", "float", tuple(f"theta_d_pos_{a}" for a in _NED)),
+                             ("theta_d_att", "float", tuple(f"theta_d_att_{a}" for a in _FRD)),
+                             ("e_pos", "float", tuple(f"e_pos_{a}" for a in _NED)),
+                             ("e_att", "float", tuple(f"e_att_{a}" for a in _FRD)))),
+        ("pmrac_rotor_loss", (("rotor_lost", "uint8_t", ("rotor_lost",)),
+                              ("failure_mode", "uint8_t", ("failure_mode",)),
+                              ("spin_rate", "float", ("spin_rate",)))),
+        ("pmrac_truth", (("lambda_true", "float", per_rotor("lambda_true")),
+                         ("wind", "float", tuple(f"wind_{a}" for a in _NED)))),
+    )
+
+
+FLIGHT_TOPICS = flight_topics()
+"""The flight topics of a quad (:func:`flight_topics` of rotors 1..4)."""
+
+
+def rotors_of(columns: Iterable[str]) -> tuple[str, ...]:
+    """Rotor names of the per-rotor columns among ``columns`` (``thrust_cmd_i``); a quad's if there are none."""
+    names = tuple(c[len("thrust_cmd_"):] for c in columns if c.startswith("thrust_cmd_"))
+    return names or _ROT
 
 
 class FlightULog:
     """A :class:`ULogWriter` fed with rows in the flight-log column vocabulary (module docstring).
 
-    ``columns`` limits the topics of :data:`FLIGHT_TOPICS` to those with at
-    least one of the given columns (e.g. a companion has no ``lambda_true``);
+    ``columns`` limits the topics of :func:`flight_topics` (for the rotors
+    those columns name) to those with at least one of the given columns (e.g.
+    a companion has no ``lambda_true``);
     ``extra`` declares more topics, always written:
     ``{topic: [(field, type, (column, ...)), ...]}``.
     """
@@ -295,8 +318,10 @@ class FlightULog:
         meta = {"sys_name": "pmrac-mav", "ver_sw": __version__}
         meta.update(info or {})
         self.writer = ULogWriter(path, start_us=start_us, info=meta, params=params)
+        columns = None if columns is None else list(columns)
         have = None if columns is None else set(columns)
-        specs = [(k, v, False) for k, v in FLIGHT_TOPICS]
+        topics = FLIGHT_TOPICS if columns is None else flight_topics(rotors_of(columns))
+        specs = [(k, v, False) for k, v in topics]
         specs += [(k, tuple(v), True) for k, v in (extra or {}).items()]
         self._plan: list[tuple[Topic, list[str], list[str]]] = []
         for name, fields, always in specs:
@@ -338,4 +363,5 @@ class FlightULog:
         self.close()
 
 
-__all__ = ["ULogWriter", "Topic", "ULogError", "FlightULog", "FLIGHT_TOPICS", "LOG_LEVELS"]
+__all__ = ["ULogWriter", "Topic", "ULogError", "FlightULog", "FLIGHT_TOPICS", "flight_topics", "rotors_of",
+           "LOG_LEVELS"]

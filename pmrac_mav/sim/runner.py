@@ -130,7 +130,8 @@ class SimResult:
     crash_reason: str | None
     wall_s: float
     events_applied: list = field(default_factory=list)
-    kernel_s: float = 0.0   # of wall_s, the time inside the compiled closed_loop calls
+    kernel_s: float = 0.0      # of wall_s, the time inside the compiled closed_loop calls
+    kernel_cpu_s: float = 0.0  # the CPU time of this thread in those calls
 
 
 def hover_thrust_n(vehicle) -> float:
@@ -262,7 +263,7 @@ def simulate(scenario: ScenarioConfig, architecture: str = "baseline",
     log_i, counters, u_acc, out = run.log_i, run.counters, run.u_acc, run.out
     event_ticks = [_event_tick(e.t_s, dt_inner) for e in timeline.events]
     t0 = time.perf_counter()
-    kernel_s = 0.0
+    kernel_s = kernel_cpu_s = 0.0
     k = 0
     crash_code = 0
     while k <= n_ticks:
@@ -279,9 +280,10 @@ def simulate(scenario: ScenarioConfig, architecture: str = "baseline",
             sn = SensorArrays(sens.hist_t, sens.hist_x, sens.hist_head, sens.period_s, sens.delay_s, sens.k_last,
                               sens.enabled, sens.key, sens.sigma12, sens.bias12, *meas)
             ct = ControllerArrays(ctrl.S, ctrl.P, *ctrl_bufs)
-            tk = time.perf_counter()
+            tk, ck = time.perf_counter(), time.thread_time()
             status = closed_loop(k, k_end, n_ticks, n_inner, outer_every, plant.dt_s, pl, wd, sn, ct, run)
             kernel_s += time.perf_counter() - tk
+            kernel_cpu_s += time.thread_time() - ck
             k = int(out[0])
             plant.step_count = min(k, n_ticks) * n_inner
             if status != LOOP_REFILL:
@@ -314,7 +316,8 @@ def simulate(scenario: ScenarioConfig, architecture: str = "baseline",
     metrics["rejected_inputs"] = est.rejected_inputs
     return SimResult(scenario=scenario, architecture=architecture, log=log, metrics=metrics,
                      crashed=plant.crashed, crash_reason=plant.crash_reason, wall_s=wall,
-                     events_applied=list(timeline.applied), kernel_s=kernel_s)
+                     events_applied=list(timeline.applied), kernel_s=kernel_s,
+                     kernel_cpu_s=kernel_cpu_s)
 
 
 def result_json(res: SimResult) -> dict:
