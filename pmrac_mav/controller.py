@@ -24,6 +24,7 @@ import numpy as np
 from .config.controller import ARCHITECTURES, PARAMETRISATIONS, ControllerConfig
 from .config.vehicle import VehicleConfig
 from .core import layout as L
+from .core.collective import collective_and_pattern
 from .core.constants import G
 from .core.step import inner_step, outer_step
 from .model import effectiveness as eff
@@ -356,7 +357,7 @@ class Controller:
         # of λ̂ is reported as a collective, mass-ambiguous effectiveness, and
         # the per-rotor pattern (what the torques observe) separately.
         lam = g(L.S_LAM_HAT, 4)
-        coll = float(lam.mean())
+        coll, pattern = collective_and_pattern(lam)
 
         return Estimates(
             lambda_hat=g(L.S_LAM_HAT, 4),
@@ -371,6 +372,6 @@ class Controller:
             allocation_fallbacks=int(S[L.S_FALLBACKS]),
             rejected_inputs=int(S[L.S_REJECTED]),
             collective_hat=coll,
-            pattern_hat=lam / coll if coll > 0.0 else np.ones(4),
+            pattern_hat=pattern,
             allocation_static_steps=int(S[L.S_ALLOC_STATIC]),
         )

@@ -194,7 +194,7 @@ async def test_handshake_takeoff_and_hover(vehicle_cfg, warm_controller, tmp_pat
     assert hb.get_srcComponent() == 191
     # estimates on NAMED_VALUE_FLOAT
     names = {m.name for m in rig.companion_sent("NAMED_VALUE_FLOAT")}
-    assert {"lam_hat_1", "lam_hat_4", "thd_pos_n", "thd_pos_d"} <= names
+    assert {"lam_hat_1", "lam_hat_4", "thd_pos_n", "thd_pos_d", "lam_coll", "lam_pat_1", "lam_pat_4"} <= names
     res = await rig.stop()
     assert res.flew and not res.safety_hold and res.reason == "test done"
     # on exit: LAND asked, no setpoint after it
@@ -205,6 +205,10 @@ async def test_handshake_takeoff_and_hover(vehicle_cfg, warm_controller, tmp_pat
     log = FlightLog.load(tmp_path / "run.csv")
     assert len(log) > 50 and np.all(np.diff(log.t) > 0)
     assert abs(log.col("pos_d")[-1] + 2.0) < 0.3
+    lam = log.cols("lambda_hat", ("1", "2", "3", "4"))          # collective + pattern, the sim log's columns
+    np.testing.assert_allclose(log.col("collective_hat"), lam.mean(axis=1), rtol=1e-5)
+    np.testing.assert_allclose(log.cols("pattern_hat", ("1", "2", "3", "4")), lam / lam.mean(axis=1)[:, None],
+                               rtol=1e-5)
     from pymavlink import mavutil
 
     tl = mavutil.mavlink_connection(str(tmp_path / "run.tlog"), dialect="common")

@@ -763,6 +763,9 @@ class CompanionCore:
             row[f"thrust_cmd_{i + 1}"] = thrust[i]
             row[f"lambda_hat_{i + 1}"] = est.lambda_hat[i]
             row[f"motor_cmd_{i + 1}"] = self._cmd_sent[i]
+        row["collective_hat"] = est.collective_hat
+        for i, p in enumerate(est.pattern_hat):
+            row[f"pattern_hat_{i + 1}"] = p
         for i, a in enumerate("ned"):
             row[f"theta_d_pos_{a}"] = est.theta_d_pos_n[i]
             row[f"e_pos_{a}"] = est.e_pos_m_s[i]

@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from ..core import layout as L
+from ..core.collective import collective_pattern
 from ..core.mathk import quat_to_euler
 from ..jit import kernel
 from sitl.dynamics import X_MOTOR, X_POS, X_Q, X_VEL
@@ -33,23 +34,40 @@ def _cols(prefix, names):
 NED = ("n", "e", "d")
 FRD = ("x", "y", "z")
 ROTORS = ("1", "2", "3", "4")
-LOG_COLUMNS: tuple[tuple[str, str], ...] = tuple(
-    [("t_s", "time (s)")]
-    + [(c, "true position NED (m)") for c in _cols("pos", NED)]
-    + [(c, "reference position NED (m)") for c in _cols("ref", NED)]
-    + [(c, "true velocity NED (m/s)") for c in _cols("vel", NED)]
-    + [(c, "true attitude, roll/pitch/yaw (rad, ZYX Euler)") for c in ("roll", "pitch", "yaw")]
-    + [(c, "rotor thrust sent by the controller (N)") for c in _cols("thrust_cmd", ROTORS)]
-    + [(c, "rotor thrust actually produced, lambda x motor (N)") for c in _cols("thrust_act", ROTORS)]
-    + [(c, "true rotor efficiency lambda") for c in _cols("lambda_true", ROTORS)]
-    + [(c, "estimated effectiveness diag(Lambda_hat) (1 for baseline)") for c in _cols("lambda_hat", ROTORS)]
-    + [(c, "position disturbance estimate theta_d,pos NED (N)") for c in _cols("theta_d_pos", NED)]
-    + [(c, "attitude disturbance estimate theta_d,att FRD (N m)") for c in _cols("theta_d_att", FRD)]
-    + [(c, "position predictor error v - v_hat (m/s)") for c in _cols("e_pos", NED)]
-    + [(c, "attitude predictor error w - w_hat (rad/s)") for c in _cols("e_att", FRD)]
-    + [(c, "wind velocity NED (m/s)") for c in _cols("wind", NED)]
-    + [("saturated", "1 if a rotor was on a limit at the last inner tick")]
-)
+"""Rotor names of a quad's log; a vehicle with n rotors has ``rotor_names(n)``."""
+
+
+def rotor_names(n: int) -> tuple[str, ...]:
+    return tuple(str(i) for i in range(1, n + 1))
+
+
+def log_columns(n_rotors: int = 4) -> tuple[tuple[str, str], ...]:
+    """The log's columns for a vehicle with ``n_rotors`` rotors (one per-rotor column each)."""
+    rotors = rotor_names(n_rotors)
+    return tuple(
+        [("t_s", "time (s)")]
+        + [(c, "true position NED (m)") for c in _cols("pos", NED)]
+        + [(c, "reference position NED (m)") for c in _cols("ref", NED)]
+        + [(c, "true velocity NED (m/s)") for c in _cols("vel", NED)]
+        + [(c, "true attitude, roll/pitch/yaw (rad, ZYX Euler)") for c in ("roll", "pitch", "yaw")]
+        + [(c, "rotor thrust sent by the controller (N)") for c in _cols("thrust_cmd", rotors)]
+        + [(c, "rotor thrust actually produced, lambda x motor (N)") for c in _cols("thrust_act", rotors)]
+        + [(c, "true rotor efficiency lambda") for c in _cols("lambda_true", rotors)]
+        + [(c, "estimated effectiveness diag(Lambda_hat) (1 for baseline)") for c in _cols("lambda_hat", rotors)]
+        + [(c, "position disturbance estimate theta_d,pos NED (N)") for c in _cols("theta_d_pos", NED)]
+        + [(c, "attitude disturbance estimate theta_d,att FRD (N m)") for c in _cols("theta_d_att", FRD)]
+        + [(c, "position predictor error v - v_hat (m/s)") for c in _cols("e_pos", NED)]
+        + [(c, "attitude predictor error w - w_hat (rad/s)") for c in _cols("e_att", FRD)]
+        + [(c, "wind velocity NED (m/s)") for c in _cols("wind", NED)]
+        + [("saturated", "1 if a rotor was on a limit at the last inner tick")]
+        + [("collective_hat", "collective thrust effectiveness, mean of diag(Lambda_hat): mass-ambiguous in hover "
+                              "(1 for baseline)")]
+        + [(c, "per-rotor pattern diag(Lambda_hat) / collective_hat (observable from the torques)")
+           for c in _cols("pattern_hat", rotors)]
+    )
+
+
+LOG_COLUMNS: tuple[tuple[str, str], ...] = log_columns(4)
 COLUMN_NAMES = tuple(c for c, _ in LOG_COLUMNS)
 IDX = {c: i for i, c in enumerate(COLUMN_NAMES)}
 COLUMN_ALIASES: dict[str, str] = {
@@ -81,29 +99,39 @@ C_E_POS = IDX["e_pos_n"]
 C_E_ATT = IDX["e_att_x"]
 C_WIND = IDX["wind_n"]
 C_SATURATED = IDX["saturated"]
+C_COLLECTIVE = IDX["collective_hat"]
 
 
 @kernel
 def log_row(r, t, x, lam, S, ref_pos, wind_ned):
-    """Fill one log row (layout :data:`LOG_COLUMNS`) from the plant state ``x`` and controller ``S``."""
+    """Fill one log row (layout :func:`log_columns` of ``len(lam)`` rotors) from the plant state ``x``
+    and controller ``S``."""
+    nr = lam.shape[0]
+    c_act = C_THRUST_CMD + nr
+    c_true = C_THRUST_CMD + 2 * nr
+    c_hat = C_THRUST_CMD + 3 * nr
+    sh = 4 * nr - 16
     r[C_T] = t
     for j in range(3):
         r[C_POS + j] = x[X_POS + j]
         r[C_REF + j] = ref_pos[j]
         r[C_VEL + j] = x[X_VEL + j]
     r[C_EULER], r[C_EULER + 1], r[C_EULER + 2] = quat_to_euler(x[X_Q], x[X_Q + 1], x[X_Q + 2], x[X_Q + 3])
-    for i in range(4):
+    for i in range(nr):
         r[C_THRUST_CMD + i] = S[L.S_U + i]
-        r[C_THRUST_ACT + i] = lam[i] * x[X_MOTOR + i]
-        r[C_LAMBDA_TRUE + i] = lam[i]
-        r[C_LAMBDA_HAT + i] = S[L.S_LAM_HAT + i]
+        r[c_act + i] = lam[i] * x[X_MOTOR + i]
+        r[c_true + i] = lam[i]
+        r[c_hat + i] = S[L.S_LAM_HAT + i]
     for j in range(3):
-        r[C_THETA_D_POS + j] = S[L.S_TH_D_POS + j]
-        r[C_THETA_D_ATT + j] = S[L.S_TH_D_ATT + j]
-        r[C_E_POS + j] = S[L.S_E_POS + j]
-        r[C_E_ATT + j] = S[L.S_E_ATT + j]
-        r[C_WIND + j] = wind_ned[j]
-    r[C_SATURATED] = S[L.S_SATURATED]
+        r[C_THETA_D_POS + sh + j] = S[L.S_TH_D_POS + j]
+        r[C_THETA_D_ATT + sh + j] = S[L.S_TH_D_ATT + j]
+        r[C_E_POS + sh + j] = S[L.S_E_POS + j]
+        r[C_E_ATT + sh + j] = S[L.S_E_ATT + j]
+        r[C_WIND + sh + j] = wind_ned[j]
+    r[C_SATURATED + sh] = S[L.S_SATURATED]
+    # collective + pattern (core.collective), the pattern written in place, after the collective
+    c_coll = C_COLLECTIVE + sh
+    r[c_coll] = collective_pattern(S[L.S_LAM_HAT:L.S_LAM_HAT + nr], nr, r[c_coll + 1:c_coll + 1 + nr])
 
 
 class FlightLog:
@@ -116,8 +144,15 @@ class FlightLog:
         self._idx = {c: i for i, c in enumerate(self.columns)}
 
     @classmethod
-    def allocate(cls, n_rows: int, meta: dict | None = None) -> "FlightLog":
-        return cls(np.full((n_rows, len(COLUMN_NAMES)), np.nan), meta)
+    def allocate(cls, n_rows: int, meta: dict | None = None, n_rotors: int = 4) -> "FlightLog":
+        cols = COLUMN_NAMES if n_rotors == 4 else tuple(c for c, _ in log_columns(n_rotors))
+        return cls(np.full((n_rows, len(cols)), np.nan), meta, cols)
+
+    @property
+    def rotors(self) -> tuple[str, ...]:
+        """Rotor names of the per-rotor columns ("1".."n"; a quad's log without them: "1".."4")."""
+        names = tuple(c[len("thrust_cmd_"):] for c in self.columns if c.startswith("thrust_cmd_"))
+        return names or ROTORS
 
     def __len__(self) -> int:
         return self.data.shape[0]
@@ -176,14 +211,15 @@ class FlightLog:
             from pyulog import ULog
         except ImportError:
             raise ValueError("reading ULog needs pyulog (pip install pyulog)") from None
-        from ..logs.ulog import FLIGHT_TOPICS
+        from ..logs.ulog import flight_topics
 
         try:
             ul = ULog(str(path))
         except Exception as exc:  # pyulog raises bare exceptions on corrupt files
             raise ValueError(f"not a readable ULog file ({exc})") from None
         data = {d.name: d.data for d in ul.data_list if d.multi_id == 0}
-        spec = dict(FLIGHT_TOPICS)
+        n_rot = sum(1 for k in data.get("pmrac_thrust", {}) if k.startswith("cmd[")) or len(ROTORS)
+        spec = dict(flight_topics(rotor_names(n_rot)))
         first = next((n for n in spec if n in data), None)
         if first is None:
             raise ValueError("no pmrac-mav topics in this ULog file")
