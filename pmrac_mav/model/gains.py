@@ -161,6 +161,21 @@ def _derive(vehicle: VehicleConfig, t: GainTargets) -> dict[str, tuple[object, s
     }
 
 
+def quiet_estimator(vehicle: VehicleConfig, t: GainTargets) -> tuple[float, float, float, float, float]:
+    """``(K_pred,q, Γ_q, e_trigger, hold, release)`` of the quiet horizontal disturbance estimator.
+
+    ``Γ_q = m² K_pred,q / τ_q`` (as the fast one); the fast estimate enters ``f_c`` when the fast
+    predictor's horizontal error exceeds ``e_trigger = k σ_v`` (its innovation in hover is about
+    1.5 σ_v per axis, so k = 6 is rarely reached by noise alone).  ``K_pred,q = 0``: off (zeros).
+    """
+    k = t.quiet_predictor_rad_s
+    if k <= 0.0:
+        return 0.0, 0.0, 0.0, 0.0, 0.0
+    m = vehicle.mass_kg
+    return (float(k), float(m * m * k / t.quiet_disturbance_time_s), float(t.fast_trigger_sigmas * t.velocity_noise_m_s),
+            float(t.fast_hold_s), float(t.fast_release_s))
+
+
 def _get(cfg, key: str):
     obj = cfg
     for part in key.split("."):
@@ -248,6 +263,12 @@ def figures(vehicle: VehicleConfig, config: ControllerConfig, velocity_noise_m_s
                      "near the forward-Euler limit")
     if np.any(ww > 0.1 * 2 * math.pi * inner_hz):
         notes.append(f"rate bandwidth above a tenth of the inner loop rate ({inner_hz:g} Hz)")
+    k_q, g_q, e_q, hold_q, off_q = quiet_estimator(vehicle, c.targets)
+    quiet = None
+    if k_q > 0.0:
+        w_q = math.sqrt(g_q) / m
+        quiet = {"k_pred_1_s": k_q, "gamma": round(g_q, 6), "frequency_rad_s": round(w_q, 6),
+                 "damping": round(k_q / (2.0 * w_q), 6), "trigger_m_s": e_q, "hold_s": hold_q, "release_s": off_q}
     hover = m * G / (vehicle.n_rotors * vehicle.thrust_max_n)
     r = lambda a: [float(round(x, 6)) for x in np.asarray(a, dtype=float)]  # noqa: E731
     return {
@@ -257,6 +278,7 @@ def figures(vehicle: VehicleConfig, config: ControllerConfig, velocity_noise_m_s
         "rate_bandwidth_rad_s": r(ww), "rate_bandwidth_x_tau_m": r(ww * vehicle.motor_tau_s),
         "disturbance_estimator_frequency_rad_s": r(we), "disturbance_estimator_damping": r(ze),
         "disturbance_time_constant_s": r(td), "disturbance_estimate_noise_n": r(noise),
+        "quiet_disturbance_estimator": quiet,
         "velocity_noise_m_s": velocity_noise_m_s, "outer_hz": outer_hz, "inner_hz": inner_hz,
         "notes": notes,
     }
