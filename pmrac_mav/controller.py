@@ -24,6 +24,7 @@ import numpy as np
 from .config.controller import ARCHITECTURES, PARAMETRISATIONS, ControllerConfig
 from .config.vehicle import VehicleConfig
 from .core import layout as L
+from .core.collective import collective_and_pattern
 from .core.step import inner_step, outer_step
 from .model import effectiveness as eff
 from .model.gains import quiet_estimator
@@ -361,7 +362,7 @@ class Controller:
         # of λ̂ is reported as a collective, mass-ambiguous effectiveness, and
         # the per-rotor pattern (what the torques observe) separately.
         lam = g(L.S_LAM_HAT, 4)
-        coll = float(lam.mean())
+        coll, pattern = collective_and_pattern(lam)
 
         return Estimates(
             lambda_hat=g(L.S_LAM_HAT, 4),
@@ -376,7 +377,7 @@ class Controller:
             allocation_fallbacks=int(S[L.S_FALLBACKS]),
             rejected_inputs=int(S[L.S_REJECTED]),
             collective_hat=coll,
-            pattern_hat=lam / coll if coll > 0.0 else np.ones(4),
+            pattern_hat=pattern,
             allocation_static_steps=int(S[L.S_ALLOC_STATIC]),
             rotor_lost=int(S[L.S_RL_ROTOR]),
             rotor_loss_t_s=float(S[L.S_RL_T_DETECT]) if S[L.S_RL_T_DETECT] >= 0.0 else None,
