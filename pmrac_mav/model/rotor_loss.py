@@ -55,8 +55,18 @@ def remaining_allocation(vehicle) -> np.ndarray:
 
 
 def put_parameters(P: np.ndarray, vehicle, design: RotorLossDesign = DEFAULTS) -> None:
-    """Write the P_RL_* blocks for ``vehicle`` (a quad-X) into ``P``."""
+    """Write the P_RL_* blocks for ``vehicle`` (a quad-X) into ``P``.
+
+    The detector and the failure mode are quad-specific (a hexa or octo keeps yaw authority after one
+    rotor loss and needs no relaxed hover): on another vehicle both are off (threshold > 1, no
+    failure mode)."""
     d = design
+    if vehicle.n_rotors != 4:
+        P[L.P_RL_ENABLE] = 0.0
+        P[L.P_RL_ALPHA_ON] = math.inf
+        P[L.P_RL_CONFIRM_S] = math.inf
+        P[L.P_RL_W_OBS] = d.w_obs_rad_s
+        return
     P[L.P_RL_ENABLE] = 1.0 if d.enable else 0.0
     P[L.P_RL_W_OBS] = d.w_obs_rad_s
     P[L.P_RL_ALPHA_ON] = d.alpha_on
