@@ -351,7 +351,7 @@ def combine_hierarchical(S, P, param):
 
 # ---------------------------------------------------------- position (3.6, NED)
 @kernel
-def quiet_estimator(S, P, F0, F1, vx, vy, dt):
+def quiet_estimator(S, P, F0, F1, vx, vy, vz, dt):
     """The quiet horizontal disturbance estimator, beside the thesis' one (docs/GAINS.md).
 
     The same predictor and law (``θ̂' = Γ_q Proj(e_q / m)``) with its own ``K_pred,q``, ``Γ_q``,
@@ -366,16 +366,8 @@ def quiet_estimator(S, P, F0, F1, vx, vy, dt):
     m = P[P_MASS]
     k = P[P_KPRED_POS_Q]
     g = P[P_G_D_POS_Q]
-    fq = (F0 + S[S_TH_D_POS_Q] / m, F1 + S[S_TH_D_POS_Q + 1] / m)
-    xs = (vx, vy)
-    for i in range(2):
-        xp = S[S_V_PREV + i]
-        if k > 1e-9 and dt > 0.0:
-            a = math.exp(-k * dt)
-            S[S_V_HAT_Q + i] = (a * S[S_V_HAT_Q + i] + (1.0 - a) * (xp + fq[i] / k)
-                                + (xs[i] - xp) * (1.0 - (1.0 - a) / (k * dt)))
-        else:
-            S[S_V_HAT_Q + i] += dt * fq[i]
+    predictor_propagate(S, S_V_HAT_Q, S_V_PREV, k, k, k, F0 + S[S_TH_D_POS_Q] / m, F1 + S[S_TH_D_POS_Q + 1] / m,
+                        0.0, vx, vy, vz, dt)
     t0 = S[S_TH_D_POS_Q] + dt * g * (vx - S[S_V_HAT_Q]) / m
     t1 = S[S_TH_D_POS_Q + 1] + dt * g * (vy - S[S_V_HAT_Q + 1]) / m
     n = math.sqrt(t0 * t0 + t1 * t1)
@@ -433,6 +425,7 @@ def position_predictor(S, P, unified, vx, vy, vz, dt, adapt):
         predictor_reset(S, S_V_HAT, S_E_POS, vx, vy, vz)
         S[S_V_HAT_Q] = vx
         S[S_V_HAT_Q + 1] = vy
+        S[S_V_HAT_Q + 2] = vz
         return
     m = P[P_MASS]
     # forcing over the interval, from the velocity at its start (S_V_PREV)
@@ -446,7 +439,7 @@ def position_predictor(S, P, unified, vx, vy, vz, dt, adapt):
     F0 = (f0 + v0 * S[S_TH_AP_POS] + S[S_TH_D_POS] - P[P_DFV] * v0) / m
     F1 = (f1 + v1 * S[S_TH_AP_POS + 1] + S[S_TH_D_POS + 1] - P[P_DFV + 1] * v1) / m
     F2 = (f2 + v2 * S[S_TH_AP_POS + 2] + S[S_TH_D_POS + 2] - P[P_DFV + 2] * v2) / m + G
-    quiet_estimator(S, P, F0 - S[S_TH_D_POS] / m, F1 - S[S_TH_D_POS + 1] / m, vx, vy, dt)
+    quiet_estimator(S, P, F0 - S[S_TH_D_POS] / m, F1 - S[S_TH_D_POS + 1] / m, vx, vy, vz, dt)
     en = predictor_error(S, P, S_V_HAT, S_V_PREV, P_KPRED_POS, S_E_POS, F0, F1, F2, vx, vy, vz, dt)
     select_estimate(S, P, dt)
     if en <= P[P_DZ_POS]:
