@@ -457,11 +457,13 @@ def test_a_starved_paced_simulator_slips_instead_of_flying_open_loop(tmp_path):
                                                timeline_start="boot", hold_last=True, answer_timeout_s=2.0))
     step = sim.plant.step
     calls = {"n": 0}
+    walls: list[float] = []
 
     def starved_step(*a, **kw):
         calls["n"] += 1
         if calls["n"] == 100:
             time.sleep(0.3)
+        walls.append(time.monotonic())
         return step(*a, **kw)
 
     sim.plant.step = starved_step
@@ -471,7 +473,8 @@ def test_a_starved_paced_simulator_slips_instead_of_flying_open_loop(tmp_path):
     fake.thread.join(10)
     s = sim.summary()
     assert time.monotonic() - t0 >= 1.25           # 1 s simulated + the 0.3 s the process was starved
-    assert s["held_samples"] <= 10, s              # no burst of unanswered samples after the stall
+    after = np.asarray(walls[100:]) - walls[99]    # plant steps after the starved one, wall time
+    assert np.count_nonzero(after < 0.06) <= 25, after[:40]   # paced (4 ms), not the 75-sample backlog at once
     assert s["late_samples"] >= 1 and 250.0 <= s["pace_slipped_ms"] <= 600.0, s
     assert s["pace_late_max_ms"] >= 250.0
 
