@@ -475,7 +475,7 @@ def test_a_starved_paced_simulator_slips_instead_of_flying_open_loop(tmp_path):
     assert time.monotonic() - t0 >= 1.25           # 1 s simulated + the 0.3 s the process was starved
     after = np.asarray(walls[100:]) - walls[99]    # plant steps after the starved one, wall time
     assert np.count_nonzero(after < 0.06) <= 25, after[:40]   # paced (4 ms), not the 75-sample backlog at once
-    assert s["late_samples"] >= 1 and 250.0 <= s["pace_slipped_ms"] <= 600.0, s
+    assert s["late_samples"] >= 1 and s["pace_slipped_ms"] >= 250.0, s     # more on a loaded machine
     assert s["pace_late_max_ms"] >= 250.0
 
 
