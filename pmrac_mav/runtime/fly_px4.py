@@ -42,10 +42,11 @@ GPS rather than the controller.
 
 Over DDS PX4's ``vehicle_odometry`` (100 Hz, the ``dds_topics.yaml`` limit)
 is the companion's attitude source, so its inner loop runs at about 100 Hz with
-~10 ms jittered sample spacing; the built-in attitude gains (tuned for a 500 Hz
-loop) oscillate there, so this path flies :data:`DDS_ATTITUDE_GAINS` (the same
-for every controller architecture, so a baseline and an adaptive flight stay
-comparable).
+8/12 ms jittered sample spacing and about 10 ms more loop delay than in-process;
+the companion flies its own gains (the scenario's controller file or the
+built-in defaults) on this path: they hold there, where softer attitude gains
+(:data:`SOFT_ATTITUDE_GAINS`, ``attitude_gains=``) limit-cycle in the tilted
+wind hover (README, "The companion through real PX4 on the plant").
 """
 
 from __future__ import annotations
@@ -74,8 +75,9 @@ LAND_WAIT_S = 30.0
 STOP_WAIT_S = 15.0
 POLL_S = 0.1
 FAULT_SETTLE_S = 5.0
-DDS_ATTITUDE_GAINS = {"k_att": "[4.0, 4.0, 2.0]", "kw": "[0.15, 0.15, 0.15]", "kiw": "[0.10, 0.10, 0.08]"}
-"""Attitude gains for PX4's DDS rates (vehicle_odometry 100 Hz, jittered 8/12 ms), see module docstring."""
+SOFT_ATTITUDE_GAINS = {"k_att": "[4.0, 4.0, 2.0]", "kw": "[0.15, 0.15, 0.15]", "kiw": "[0.10, 0.10, 0.08]"}
+"""Softened attitude gains an earlier version flew over DDS (for comparisons: ``attitude_gains=``): with
+them the attitude cascade limit-cycles at ~0.7 Hz in the 17-degree wind hover, in-process as on PX4."""
 DDS_INNER_HZ = 100.0
 RATES_INNER_HZ = 200.0
 
@@ -129,17 +131,20 @@ def _pick_instance(say) -> int:
         raise Px4FlyError(str(exc)) from None
 
 
-def dds_gains_config(base_path: Path | None, out: Path) -> Path:
-    """A controller config file: ``base_path`` (default: the built-in defaults file) with
-    :data:`DDS_ATTITUDE_GAINS`."""
+def gains_config(base_path: Path | None, out: Path, gains: dict) -> Path:
+    """A controller config file: ``base_path`` (default: the built-in defaults file) with the attitude
+    gains ``gains`` (``{"k_att": "[..]", ...}``, e.g. :data:`SOFT_ATTITUDE_GAINS`) put in: a gain line
+    already in the file is replaced, else it goes into ``[attitude]`` (overriding the derived gain)."""
     from ..resources import find_controller
 
     base = Path(base_path) if base_path is not None else find_controller("default")
     text = base.read_text()
-    for key, value in DDS_ATTITUDE_GAINS.items():
+    for key, value in gains.items():
         text, n = re.subn(rf"(?m)^{key}\s*=\s*\[[^\]]*\]", f"{key} = {value}", text, count=1)
+        if n == 0:
+            text, n = re.subn(r"(?m)^\[attitude\][^\n]*$", lambda m: f"{m.group(0)}\n{key} = {value}", text, count=1)
         if n != 1:
-            raise ValueError(f"controller config {base}: no '{key} = [...]' line to set for the DDS rates")
+            raise ValueError(f"controller config {base}: no [attitude] table to set '{key}' in")
     out.write_text(text)
     return out
 
@@ -148,7 +153,8 @@ def fly_px4_companion(scenario_path, *, output: str, controller: str = "hierarch
                       duration_s: float | None = None, seed: int | None = None, log_dir=None,
                       perfect_sensors: bool = False, speed: float = 1.0, px4_dir=None, agent_path=None,
                       inject_url: str | None = None, wall_timeout_s: float | None = None,
-                      ready_timeout_s: float = READY_TIMEOUT_S, run_args: tuple = (), say=None) -> dict:
+                      ready_timeout_s: float = READY_TIMEOUT_S, run_args: tuple = (), estimator: str = "gps",
+                      attitude_gains: dict | None = None, say=None) -> dict:
     """Fly ``scenario_path`` with the companion through real PX4 on the plant; the summary dict.
 
     Raises ``ValueError`` / ``ConfigError`` on bad input, :class:`Px4FlyError`
@@ -160,7 +166,7 @@ def fly_px4_companion(scenario_path, *, output: str, controller: str = "hierarch
     from ..resources import find_scenario
     from .fly import flight_span
     from sitl.dds_px4 import Px4NotAvailable, agent_binary
-    from sitl.px4_hil.airframe import px4_env
+    from sitl.px4_hil.airframe import ESTIMATOR_SOURCES, VISION_EVERY, estimator_params, px4_env
     from sitl.px4_hil.defaults import DEFAULT_INJECT_URL
     from sitl.px4_hil.flight import simulator_thread
     from sitl.px4_hil.px4 import Px4Process, find_px4
@@ -174,6 +180,8 @@ def fly_px4_companion(scenario_path, *, output: str, controller: str = "hierarch
     if perfect_sensors:
         raise ValueError("--perfect-sensors: PX4's EKF2 does not pass its preflight checks on noise-free sensors "
                          "('heading estimate not stable'); not on --autopilot px4")
+    if estimator not in ESTIMATOR_SOURCES:
+        raise ValueError(f"--px4-estimator must be one of {', '.join(ESTIMATOR_SOURCES)}, got {estimator!r}")
     if not (math.isfinite(speed) and 0.05 <= speed <= 2.0):
         raise ValueError(f"speed must be in [0.05, 2] x real time, got {speed!r}")
     path = find_scenario(scenario_path)
@@ -202,7 +210,7 @@ def fly_px4_companion(scenario_path, *, output: str, controller: str = "hierarch
     opt = HilOptions(port=4560 + instance, speed=speed, log_path=str(truth),
                      inject_url=inject_url if inject_url is not None else DEFAULT_INJECT_URL,
                      timeline_start="arm", timeline_delay_s=climb, connect_timeout_s=ready_timeout_s,
-                     hold_last=output == "actuators-dds")
+                     hold_last=output == "actuators-dds", vision_every=VISION_EVERY if estimator == "vision" else 0)
     sim = from_scenario(sc, seed=seed, noise=noise, options=opt, log=lambda text: say(f"plant: {text}"))
     sim.listen()                                    # HilError: port in use (nothing started yet)
     agent_port = free_udp_port()
@@ -210,7 +218,7 @@ def fly_px4_companion(scenario_path, *, output: str, controller: str = "hierarch
     for k in list(env):
         if k.startswith("PX4_PARAM_") or k in ("PX4_SIMULATOR", "PX4_SIM_MODEL", "PX4_SYS_AUTOSTART"):
             del env[k]
-    px4_vars = px4_env(sc.vehicle)
+    px4_vars = px4_env(sc.vehicle, estimator_params(estimator, noise))
     px4_vars.update({"PX4_UXRCE_DDS_PORT": str(agent_port), "PX4_UXRCE_DDS_NS": "", "ROS_DOMAIN_ID": str(domain),
                      "PX4_PARAM_UXRCE_DDS_PTCFG": "1"})
     px4 = Px4Process(build, instance=instance, env=px4_vars, log_path=str(out / "px4.log"),
@@ -235,10 +243,12 @@ def fly_px4_companion(scenario_path, *, output: str, controller: str = "hierarch
         _wait_ready(px4, sim, errors, agent_proc, ready_timeout_s)
         say("PX4 ready for take-off; starting the companion")
         if output == "actuators-dds":
-            link_args = ["--dds-domain", str(domain), "--inner-hz", f"{DDS_INNER_HZ:g}",
-                         "--config", str(dds_gains_config(_scenario_controller_file(sc), out / "controller_dds.toml"))]
+            link_args = ["--dds-domain", str(domain), "--inner-hz", f"{DDS_INNER_HZ:g}"]
         else:
             link_args = ["--connect", f"udpin:127.0.0.1:{px4.offboard_port}", "--inner-hz", f"{RATES_INNER_HZ:g}"]
+        if attitude_gains:
+            link_args += ["--config", str(gains_config(_scenario_controller_file(sc), out / "controller_gains.toml",
+                                                       attitude_gains))]
         c_args = [sys.executable, "-m", "pmrac_mav.cli", "run", "--output", output, *link_args,
                   "--scenario", str(path), "--controller", controller, "--arm", "--offboard",
                   "--flight-duration", repr(flight_s), "--log", str(comp_log), "--stats", str(comp_stats),
@@ -286,7 +296,9 @@ def fly_px4_companion(scenario_path, *, output: str, controller: str = "hierarch
     summary = {**summarise_px4(sc, truth, comp_log, scen_s, climb, cst, simsum, controller=controller), **summary}
     summary.update({"px4_build": str(build), "px4_instance": instance, "px4_exit_status": px4_rc,
                     "dds_domain": domain if output == "actuators-dds" else None,
-                    "sensors": "HIL noise, GPS white noise (no drift)",
+                    "sensors": "HIL noise, GPS white noise (no drift)"
+                               + (", external-vision position 50 Hz" if estimator == "vision" else ""),
+                    "px4_estimator": estimator,
                     "log_dir": None if tmp is not None else str(out)})
     if tmp is not None:
         tmp.cleanup()
@@ -412,6 +424,10 @@ def summarise_px4(sc, truth_path: Path, comp_log: Path, scen_s: float, climb_s: 
     out["plant_lockstep_realtime_factor"] = simsum.get("lockstep_realtime_factor")
     out["px4_answer_latency_ms_p50"] = simsum.get("answer_latency_ms_p50")
     out["px4_answer_latency_ms_p99"] = simsum.get("answer_latency_ms_p99")
+    out["plant_late_samples"] = simsum.get("late_samples")
+    out["plant_pace_late_max_ms"] = simsum.get("pace_late_max_ms")
+    out["plant_pace_slipped_ms"] = simsum.get("pace_slipped_ms")
+    out["plant_held_samples"] = simsum.get("held_samples")
     out["plant_injections"] = simsum.get("injections")
     out["events_applied"] = simsum.get("events_applied")
     return out
@@ -434,7 +450,8 @@ def fly_px4_command(args) -> int:
         say = (lambda text: None) if quiet else (lambda text: print(f"fly: {text}", file=sys.stderr, flush=True))
         res = fly_px4_companion(args.scenario, output=args.output, controller=args.controller,
                                 duration_s=args.duration, seed=args.seed, log_dir=args.log_dir,
-                                perfect_sensors=bool(getattr(args, "perfect_sensors", False)), say=say)
+                                perfect_sensors=bool(getattr(args, "perfect_sensors", False)),
+                                estimator=getattr(args, "px4_estimator", None) or "gps", say=say)
     except (ValueError, ConfigError) as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr, flush=True)
         return 2
