@@ -35,6 +35,7 @@ TARGETS = {
     "plant_step_median_us": 3.0,
     "closed_loop_rtf": 200.0,
     "closed_loop_outside_kernel_ms": 10.0,
+    "closed_loop_outside_kernel_cpu_ms": 10.0,
     "rotorpy_ratio": 300.0,
     "lockstep_rtf": 5.0,
     "latency_p50_us": 100.0,
@@ -137,15 +138,17 @@ def bench_closed_loop(scenario: str = DEFAULT_SCENARIO, reps: int = DEFAULT_REPS
 
     sc = load_scenario(scenario)
     simulate(sc, architecture, duration_s=1.0)  # compile / load the cache
-    rtf, outside = [], []
+    rtf, outside, outside_cpu = [], [], []
     for _ in range(reps):
-        a = time.perf_counter()
+        a, c = time.perf_counter(), time.thread_time()
         r = simulate(sc, architecture)
         outside.append(1e3 * (time.perf_counter() - a - r.kernel_s))
+        outside_cpu.append(1e3 * (time.thread_time() - c - r.kernel_cpu_s))
         rtf.append(r.log.t[-1] / r.wall_s)
     return {"scenario": sc.name, "architecture": architecture, "physics_rate_hz": sc.physics_rate_hz,
             "simulated_s": sc.duration_s, "rtf_median": float(np.median(rtf)), "rtf_all": rtf,
-            "outside_kernel_ms_median": float(np.median(outside)), "outside_kernel_ms_all": outside}
+            "outside_kernel_ms_median": float(np.median(outside)), "outside_kernel_ms_all": outside,
+            "outside_kernel_cpu_ms_median": float(np.median(outside_cpu)), "outside_kernel_cpu_ms_all": outside_cpu}
 
 
 def bench_startup(reps: int = 3) -> dict:
@@ -196,15 +199,27 @@ def bench_dds(scenario: str = DEFAULT_SCENARIO) -> dict | None:
     return run_dds_benchmark(scenario)
 
 
+def bench_campaign(draws: int = 20) -> dict | None:
+    """The campaign machinery (``pmrac-mav campaign --bench``, one round of ``draws`` draws), if its extra is installed."""
+    try:
+        import pyarrow  # noqa: F401
+    except ImportError:
+        return None
+    from .campaign.bench import run_bench as run_campaign_bench
+
+    return run_campaign_bench(draws=draws, rounds=1)
+
+
 def run_bench(reps: int = DEFAULT_REPS, calls: int = DEFAULT_CALLS, scenario: str = DEFAULT_SCENARIO,
-              mavlink: bool = True, rotorpy: bool = True, say=None, dds: bool | None = None) -> dict:
+              mavlink: bool = True, rotorpy: bool = True, say=None, dds: bool | None = None,
+              campaign: bool = False) -> dict:
     """All benchmarks; ``say`` (optional) gets one progress line per stage with its wall time."""
     from .jit import JIT_ENABLED
 
     say = say or (lambda text: None)
     dds = mavlink if dds is None else dds  # both are multi-process flights; --no-mavlink skips both
     stages = ["controller", "plant", "closed_loop", "startup"] + (["rotorpy"] if rotorpy else []) + (
-        ["mavlink"] if mavlink else []) + (["dds"] if dds else [])
+        ["mavlink"] if mavlink else []) + (["dds"] if dds else []) + (["campaign"] if campaign else [])
     t_start = time.perf_counter()
     if JIT_ENABLED:
         from .jit import is_cached
@@ -231,6 +246,7 @@ def run_bench(reps: int = DEFAULT_REPS, calls: int = DEFAULT_CALLS, scenario: st
         res["rotorpy"]["ratio"] = res["closed_loop"]["rtf_median"] / res["rotorpy"]["rtf"]
     res["mavlink"] = stage("mavlink", bench_mavlink, scenario) if mavlink else None
     res["dds"] = stage("dds", bench_dds, scenario) if dds else None
+    res["campaign"] = stage("campaign", bench_campaign) if campaign else None
     say(f"done in {time.perf_counter() - t_start:.0f} s")
     res["targets"] = _check_targets(res)
     return res
@@ -244,6 +260,7 @@ def _check_targets(res: dict) -> dict:
         "plant_step_median_us": (res["plant"]["python_call"]["median_us"], "<="),
         "closed_loop_rtf": (res["closed_loop"]["rtf_median"], ">="),
         "closed_loop_outside_kernel_ms": (res["closed_loop"]["outside_kernel_ms_median"], "<="),
+        "closed_loop_outside_kernel_cpu_ms": (res["closed_loop"]["outside_kernel_cpu_ms_median"], "<="),
     }
     if res.get("rotorpy"):
         checks["rotorpy_ratio"] = (res["rotorpy"]["ratio"], ">=")
@@ -263,6 +280,8 @@ def _check_targets(res: dict) -> dict:
         bar = TARGETS[k]
         ok = v <= bar if op == "<=" else v >= bar
         out[k] = {"value": v, "target": f"{op} {bar:g}", "met": bool(ok)}
+    for k, t in ((res.get("campaign") or {}).get("targets") or {}).items():
+        out[f"campaign_{k}"] = t
     return out
 
 
@@ -280,7 +299,8 @@ def format_table(res: dict) -> str:
     c = res["closed_loop"]
     lines.append(f"in-process closed loop, {c['scenario']} ({c['simulated_s']:.0f} s, "
                  f"{c['physics_rate_hz']:.0f} Hz physics): {c['rtf_median']:.0f}x real time; "
-                 f"{c['outside_kernel_ms_median']:.1f} ms per flight outside the compiled kernel")
+                 f"{c['outside_kernel_ms_median']:.1f} ms per flight outside the compiled kernel "
+                 f"({c['outside_kernel_cpu_ms_median']:.1f} ms of CPU time)")
     lines.append(f"process start to first flight (warm kernel cache): {res['startup']['warm_start_s']:.2f} s")
     if res.get("rotorpy"):
         r = res["rotorpy"]
@@ -299,6 +319,9 @@ def format_table(res: dict) -> str:
         lines.append(dds_format(res["dds"]))
     else:
         lines.append("DDS lockstep benchmark: skipped or not available (pip install 'pmrac-mav[dds]')")
+    if res.get("campaign"):
+        from .campaign.bench import format_bench as campaign_format
+        lines += ["", "campaign machinery (pmrac-mav campaign --bench, one round):", campaign_format(res["campaign"])]
     lines.append("")
     lines.append("targets:")
     for k, t in res["targets"].items():
@@ -311,7 +334,7 @@ def cmd_bench(args) -> int:
         lambda text: print(f"pmrac-mav bench: {text}", file=sys.stderr, flush=True))
     res = run_bench(reps=args.reps, calls=args.calls, scenario=args.scenario,
                     mavlink=not args.no_mavlink, rotorpy=not args.no_rotorpy, say=say,
-                    dds=False if (args.no_dds or args.no_mavlink) else None)
+                    dds=False if (args.no_dds or args.no_mavlink) else None, campaign=args.campaign)
     print(json.dumps(res) if args.json else format_table(res))
     return 0
 
@@ -326,5 +349,7 @@ def add_subcommand(sub) -> None:
     b.add_argument("--no-mavlink", action="store_true", help="skip the multi-process MAVLink benchmark (and the DDS one)")
     b.add_argument("--no-rotorpy", action="store_true", help="skip the RotorPy comparison")
     b.add_argument("--no-dds", action="store_true", help="skip the multi-process uXRCE-DDS benchmark")
+    b.add_argument("--campaign", action="store_true", help="also benchmark the campaign machinery (local pool and "
+                   "Dask, one round of 20 draws; 'pmrac-mav campaign --bench' has more)")
     b.add_argument("-q", "--quiet", action="store_true", help="no progress lines on stderr")
     b.set_defaults(func=cmd_bench)

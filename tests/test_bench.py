@@ -15,7 +15,9 @@ def test_bench_json_structure(capsys):
     assert res["plant"]["python_call"]["median_us"] > 0
     assert res["closed_loop"]["rtf_median"] > 0
     assert res["rotorpy"] is None and res["mavlink"] is None
-    assert {"controller_hierarchical_median_us", "closed_loop_rtf"} <= set(res["targets"])
+    assert {"controller_hierarchical_median_us", "closed_loop_rtf", "closed_loop_outside_kernel_ms"} <= set(res["targets"])
+    c = res["closed_loop"]   # the part of a flight outside the compiled kernel: positive, below the whole flight
+    assert 0 < c["outside_kernel_ms_median"] < 1e3 * c["simulated_s"] / c["rtf_median"] + 50
 
 
 def test_bench_table(capsys):

@@ -268,22 +268,18 @@ def _alive(pid):
     return st.rsplit(")", 1)[1].split()[0] != "Z"
 
 
-@needs_arrow
-@pytest.mark.slow
-def test_sigkill_mid_run_then_resume_flies_only_what_is_missing(tmp_path, local_run):
-    from pmrac_mav.campaign.store import read_results, result_files
-
-    spec_path = small_spec(tmp_path, name="kill", draws=80, duration=8.0, controllers=("baseline",))
-    out = tmp_path / "out"
+def _killed_when(spec_path, out, chunk, ready, poll_s=0.01, timeout_s=120.0):
+    """Run ``pmrac-mav campaign`` (1 worker, ``--chunk``) in a process and SIGKILL it once ``ready()``;
+    returns the child processes it had."""
     proc = subprocess.Popen([sys.executable, "-m", "pmrac_mav.cli", "campaign", str(spec_path), "--out", str(out),
-                             "--workers", "1", "--chunk", "2", "--quiet"], cwd=ROOT,
+                             "--workers", "1", "--chunk", str(chunk), "--quiet"], cwd=ROOT,
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     kids = []
     try:
-        t_end = time.monotonic() + 120
-        while len(result_files(out)) < 3 and proc.poll() is None and time.monotonic() < t_end:
+        t_end = time.monotonic() + timeout_s
+        while proc.poll() is None and time.monotonic() < t_end and not ready():
             kids = _children(proc.pid) or kids
-            time.sleep(0.01)
+            time.sleep(poll_s)
         kids = _children(proc.pid) or kids
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait(timeout=10)
@@ -291,6 +287,17 @@ def test_sigkill_mid_run_then_resume_flies_only_what_is_missing(tmp_path, local_
         if proc.poll() is None:
             os.kill(proc.pid, signal.SIGKILL)
             proc.wait()
+    return kids
+
+
+@needs_arrow
+@pytest.mark.slow
+def test_sigkill_mid_run_then_resume_flies_only_what_is_missing(tmp_path, local_run):
+    from pmrac_mav.campaign.store import read_results, result_files
+
+    spec_path = small_spec(tmp_path, name="kill", draws=80, duration=8.0, controllers=("baseline",))
+    out = tmp_path / "out"
+    kids = _killed_when(spec_path, out, 2, lambda: len(result_files(out)) >= 3)
     first = {f.name: f.read_bytes() for f in result_files(out)}
     assert 3 <= len(first) < 40, "the campaign must be killed mid-way"
     t_end = time.monotonic() + 10                               # the worker dies with its parent
@@ -365,21 +372,8 @@ def test_each_flight_is_on_disk_when_it_ends_not_when_its_chunk_does(tmp_path, l
 
     spec_path = small_spec(tmp_path, name="journal", draws=80, duration=8.0, controllers=("baseline",))
     out = tmp_path / "out"
-    proc = subprocess.Popen([sys.executable, "-m", "pmrac_mav.cli", "campaign", str(spec_path), "--out", str(out),
-                             "--workers", "1", "--chunk", "80", "--quiet"], cwd=ROOT,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    try:
-        t_end = time.monotonic() + 120
-        while proc.poll() is None and time.monotonic() < t_end:
-            if sum(f.read_bytes().count(b"\n") for f in store.journal_files(out)) >= 5:
-                break
-            time.sleep(0.005)
-        os.kill(proc.pid, signal.SIGKILL)
-        proc.wait(timeout=10)
-    finally:
-        if proc.poll() is None:
-            os.kill(proc.pid, signal.SIGKILL)
-            proc.wait()
+    _killed_when(spec_path, out, 80, lambda: sum(f.read_bytes().count(b"\n") for f in store.journal_files(out)) >= 5,
+                 poll_s=0.005)
     assert not store.result_files(out), "killed before the chunk ended: no Parquet file yet"
     done = store.done_flights(out)
     assert 5 <= len(done) < 80 and done == {(n, "baseline") for n in range(len(done))}
@@ -464,3 +458,24 @@ def test_base_events_kept_or_replaced():
     assert flight_scenario(_spec(), draw(_spec(), 0)).events == ()
     with pytest.raises(ConfigError, match="duration_s: 20 s ends before event 1"):
         _spec(base_events="keep", duration_s=20.0)
+
+
+@needs_arrow
+@pytest.mark.slow
+def test_campaign_bench_reports_its_figures(local_run):
+    """One round of one draw, local pool only: every figure is there and finite (no thresholds here)."""
+    from pmrac_mav.campaign.bench import format_bench, run_bench
+
+    res = run_bench(draws=1, rounds=1, dask=False)
+    assert res["flights"] == 3 and res["machine"]["loadavg_start"] and res["machine"]["loadavg_end"]
+    for k in ("outside_kernel_ms", "outside_kernel_cpu_ms", "overhead_ms", "flight_ms"):
+        assert 0 < res[k]["median"] <= res[k]["max"], k
+    assert res["outside_kernel_cpu_ms"]["median"] < res["flight_ms"]["median"]
+    lo = res["local"]
+    assert lo["rows"] == 3 and 0 <= lo["scheduling_share"] < 1 and set(lo["idle"]) == {"lead_in", "between",
+                                                                                         "tail", "unused"}
+    assert res["persistence"]["streamed_rows_frac"]["local"] > 0
+    assert {"local_efficiency", "outside_kernel_median_ms", "outside_kernel_cpu_median_ms",
+            "scheduling_share_local"} <= set(res["targets"])
+    text = format_bench(res)
+    assert "persistence, local" in text and "targets:" in text
