@@ -152,3 +152,23 @@ def test_the_companion_over_mavlink_survives_the_loss_as_in_process(tmp_path):
     assert abs(s["touchdown_tilt_deg"] - inproc["touchdown_tilt_deg"]) < 10.0
     text = (tmp_path / "companion.out").read_text()
     assert "ROTOR LOSS: rotor 2 lost" in text
+
+
+def test_campaign_spec_draws_the_altitude_and_bounds_the_severity(tmp_path):
+    from pmrac_mav.campaign.spec import draw, flight_scenario, load_spec, spec_from_dict
+    from pmrac_mav.config.schema import ConfigError
+
+    spec = load_spec(ROOT / "configs/campaigns/rotor_loss.toml")
+    assert spec.success.metric == "rotor_loss_severity" and spec.n_draws == 200
+    alts = []
+    for n in range(20):
+        v = draw(spec, n)
+        sc = flight_scenario(spec, v)
+        assert sc.initial.position_ned_m[2] == sc.reference.position_ned_m[2] == -v["altitude_m"]
+        assert [(e.motor, e.efficiency) for e in sc.events if e.type == "rotor"] == [(v["fault_rotor"], 0.0)]
+        alts.append(v["altitude_m"])
+    assert 2.0 <= min(alts) < max(alts) <= 20.0
+    # the altitude moves a hover reference only
+    with pytest.raises(ConfigError, match="altitude_m"):
+        spec_from_dict({"name": "x", "scenario": str(SCEN / "figure8.toml"), "controllers": ["baseline"],
+                        "draws": 1, "seed": 1, "params": {"altitude_m": 5.0}}, file=tmp_path / "x.toml")
