@@ -589,7 +589,7 @@ class CompanionCore:
         if self.flying and self._outer_done:
             _, cmd = self.ctrl.update_inner(t, self._q, self._w)
             self._cmd[:] = cmd
-            if self.ctrl.rotor_lost != self._rotor_lost:
+            if getattr(self.ctrl, "rotor_lost", 0) != self._rotor_lost:  # a controller without the detector: 0
                 self._rotor_loss_changed(t)
             if self.rates_output:
                 self._rt = rates_thrust(self.ctrl)
@@ -734,14 +734,14 @@ class CompanionCore:
 
     def _rotor_loss_changed(self, t: float) -> None:
         """A complete rotor loss declared (or the rotor working again): one line, a log event."""
-        k = self.ctrl.rotor_lost
+        k = getattr(self.ctrl, "rotor_lost", 0)
         if k:
             text = (f"ROTOR LOSS: rotor {k} lost at t = {t:.3f} s: relaxed-hover failure mode "
                     f"(yaw given up), descending to land")
         else:
             text = f"ROTOR LOSS: rotor {self._rotor_lost} works again at t = {t:.3f} s: normal control"
         self._rotor_lost = k
-        self.counters["rotor_loss_events"] = self.ctrl.rotor_loss_events
+        self.counters["rotor_loss_events"] = getattr(self.ctrl, "rotor_loss_events", 0)
         self.say(text)
         if self.log is not None:
             self.log.event(text, "CRITICAL" if k else "WARNING")
@@ -759,8 +759,9 @@ class CompanionCore:
         pattern = getattr(est, "pattern_hat", None)
         if pattern is not None:
             values += [(f"lam_pat_{i + 1}", pattern[i]) for i in range(len(pattern))]
-        values += [("rotor_lost", est.rotor_lost), ("fail_mode", float(est.failure_mode)),
-                   ("spin_rate", est.spin_rate_rad_s)]
+        if hasattr(est, "rotor_lost"):   # complete rotor loss, where the controller has the detector
+            values += [("rotor_lost", est.rotor_lost), ("fail_mode", float(est.failure_mode)),
+                       ("spin_rate", est.spin_rate_rad_s)]
         self.outbox.append(EstimateValues(t_us, tuple((n, float(v)) for n, v in values)))
         self.counters["estimates"] += 1
 
@@ -795,9 +796,9 @@ class CompanionCore:
         for i, a in enumerate("wxyz"):
             row[f"q{a}"] = self._q[i]
         row["saturated"] = float(self.ctrl.saturated) if hasattr(self.ctrl, "saturated") else math.nan
-        row["rotor_lost"] = est.rotor_lost
-        row["failure_mode"] = float(est.failure_mode)
-        row["spin_rate"] = est.spin_rate_rad_s
+        row["rotor_lost"] = getattr(est, "rotor_lost", math.nan)
+        row["failure_mode"] = float(getattr(est, "failure_mode", math.nan))
+        row["spin_rate"] = getattr(est, "spin_rate_rad_s", math.nan)
         for i, a in enumerate("xyz"):
             row[f"rate_{a}"] = self._w[i]
         self.log.write(row)
