@@ -191,7 +191,10 @@ def compare(scenario_path, adaptive=DEFAULT_ADAPTIVE, controller_path=None, para
 
     sc, cfg = _load(scenario_path, controller_path, parametrisation, seed, duration_s)
     say = say or (lambda text: None)
-    warm_kernels(sc, cfg, "hierarchical", say)
+    if tuple(adaptive) == DEFAULT_ADAPTIVE and sc.vehicle.n_rotors != 4:
+        # hierarchical allocation is defined for a quad-X only (docs/ADAPTIVE_EDGES.md, "n rotors")
+        adaptive = tuple(a for a in adaptive if a != "hierarchical")
+    warm_kernels(sc, cfg, adaptive[0] if adaptive else "baseline", say)
     results = {}
     out = {}
     t_ev = min((e.t_s for e in sc.events), default=None)

@@ -33,6 +33,14 @@ from .model import effectiveness as eff
 #: ``lambda_min``): a rotor estimated as lost still gets at most 1/0.5 of its
 #: nominal share, so it keeps being commanded and shows when it works again.
 ALLOC_LAMBDA_FLOOR = 0.5
+#: Over-actuated vehicles (n > 4): a rotor whose λ̂ stays below the allocation floor this
+#: long (s) is released by the allocator (weight 0, probe command; docs/ADAPTIVE_EDGES.md).
+#: Longer than the short outages a quad must ride through (0.1–0.3 s in the edge suite).
+RELEASE_AFTER_S = 0.25
+#: Over-actuated vehicles: ε of the deviation-weighted λ̂ gains (core.adaptive.sparse_update).
+SPARSITY_EPS = 0.1
+#: Over-actuated vehicles: rate (1/s) of the re-weighted leakage of λ̂ towards 1 (same function).
+SPARSITY_LEAK_1_S = 2.0
 #: Bandwidth (rad/s) of the low-pass through which θ̂_d,pos enters f_c.
 CANCEL_BANDWIDTH_RAD_S = 0.0
 
@@ -83,7 +91,8 @@ def _state_limit(limit, gain) -> np.ndarray:
 
 
 def _design_constants() -> tuple:
-    return (ALLOC_LAMBDA_FLOOR, CANCEL_BANDWIDTH_RAD_S, LAMBDA_HORIZONTAL_WEIGHT, VERTICAL_DISTURBANCE_LEAK_1_S)
+    return (ALLOC_LAMBDA_FLOOR, CANCEL_BANDWIDTH_RAD_S, LAMBDA_HORIZONTAL_WEIGHT, VERTICAL_DISTURBANCE_LEAK_1_S,
+            RELEASE_AFTER_S, SPARSITY_EPS, SPARSITY_LEAK_1_S)
 
 
 @functools.lru_cache(maxsize=32)
@@ -108,8 +117,14 @@ def build_parameters(vehicle: VehicleConfig, config: ControllerConfig, architect
 def _build_parameters(vehicle: VehicleConfig, config: ControllerConfig, architecture: str) -> np.ndarray:
     if architecture not in ARCHITECTURES:
         raise ControllerError(f"architecture must be one of {', '.join(ARCHITECTURES)}, got {architecture!r}")
-    if vehicle.n_rotors != 4:
-        raise ControllerError("only quadrotors (4 rotors) are supported")
+    n = vehicle.n_rotors
+    if n > L.MAX_ROTORS:
+        raise ControllerError(f"{n} rotors: the controller flies at most {L.MAX_ROTORS}")
+    if architecture == "hierarchical" and n != L.HIER_ROTORS:
+        raise ControllerError(
+            f"hierarchical allocation is defined for a quad-X (its D + 1 vᵀ structure (27) needs the ±1/2 "
+            f"moment basis of 4 rotors); this vehicle has {n} rotors: use unified or baseline"
+        )
     P = np.zeros(L.P_SIZE)
     pos, att, ad = config.position, config.attitude, config.adaptive
     J = vehicle.inertia
@@ -127,6 +142,7 @@ def _build_parameters(vehicle: VehicleConfig, config: ControllerConfig, architec
         a = np.asarray(values, dtype=float).ravel()
         P[i:i + a.size] = a
 
+    put(L.P_NROT, n)
     put(L.P_MASS, vehicle.mass_kg)
     put(L.P_J, J)
     put(L.P_JINV, np.linalg.inv(J))
@@ -148,21 +164,28 @@ def _build_parameters(vehicle: VehicleConfig, config: ControllerConfig, architec
     put(L.P_KIW, att.kiw)
     put(L.P_XIW_MAX, _state_limit(att.integrator_limit_n_m, att.kiw))
     put(L.P_WFF_TAU, att.rate_ff_tau_s)
-    put(L.P_WM, W_M)
+    B4 = np.vstack([np.ones((1, n)), W_M])
+    R = L.MAX_ROTORS
+    for k in range(3):
+        put(L.P_WM + R * k, W_M[k])
+    for k in range(4):
+        put(L.P_B4 + R * k, B4[k])
     put(L.P_B4INV, eff.allocation_matrix(vehicle))
     put(L.P_TMAX, vehicle.thrust_max_n)
     put(L.P_THR_FAC, vehicle.thrust_curve_factor)
     put(L.P_TAU_M, vehicle.motor_tau_s if ad.motor_lag_model else 0.0)
-    put(L.P_VM, basis.V_M)
-    put(L.P_UMR, basis.U_Mr)
-    put(L.P_DM, basis.D_M)
-    if basis.B_Lambda is not None:
-        put(L.P_BL, basis.B_Lambda)
-        put(L.P_BLINV, np.linalg.inv(basis.B_Lambda))
-    put(L.P_F2D, eff.full_to_diagonal(basis.V_M))
-    lo, hi = eff.entry_bounds(basis.V_M, ad.lambda_min, ad.lambda_max)
-    put(L.P_MM_LO, lo)
-    put(L.P_MM_HI, hi)
+    if n == L.HIER_ROTORS:
+        # the hierarchical architecture's blocks (quad-X; unified and baseline do not read them)
+        put(L.P_VM, basis.V_M)
+        put(L.P_UMR, basis.U_Mr)
+        put(L.P_DM, basis.D_M)
+        if basis.B_Lambda is not None:
+            put(L.P_BL, basis.B_Lambda)
+            put(L.P_BLINV, np.linalg.inv(basis.B_Lambda))
+        put(L.P_F2D, eff.full_to_diagonal(basis.V_M))
+        lo, hi = eff.entry_bounds(basis.V_M, ad.lambda_min, ad.lambda_max)
+        put(L.P_MM_LO, lo)
+        put(L.P_MM_HI, hi)
     a, p = ad.attitude, ad.position
     put(L.P_KPRED_ATT, a.k_pred)
     put(L.P_KPRED_POS, p.k_pred)
@@ -170,7 +193,7 @@ def _build_parameters(vehicle: VehicleConfig, config: ControllerConfig, architec
     # θ̂_d,att: bandwidth √Γ / J_ii  ->  Γ scaled by (J_ii / J_ref,ii)²
     put(L.P_G_D_ATT, np.asarray(a.gamma_theta_d, dtype=float)
         * (np.diag(J) / np.asarray(REF_INERTIA_KG_M2)) ** 2)
-    att_scale = _ref_att_lambda_metric() / _att_lambda_metric(W_M, J, vehicle.mass_kg * G / 4.0)
+    att_scale = _ref_att_lambda_metric() / _att_lambda_metric(W_M, J, vehicle.mass_kg * G / n)
     put(L.P_G_L_ATT, a.gamma_lambda * att_scale)
     put(L.P_G_AP_POS, p.gamma_theta_ap)
     # Γ_d,pos acts per unit mass²: θ̂_d/m (the disturbance acceleration) then
@@ -197,6 +220,9 @@ def _build_parameters(vehicle: VehicleConfig, config: ControllerConfig, architec
     put(L.P_CANCEL_W, getattr(ad, "cancel_bandwidth_rad_s", CANCEL_BANDWIDTH_RAD_S))
     put(L.P_LAM_HORIZ, getattr(ad, "lambda_horizontal_weight", LAMBDA_HORIZONTAL_WEIGHT))
     put(L.P_D_LEAK_D, getattr(ad, "vertical_disturbance_leak_1_s", VERTICAL_DISTURBANCE_LEAK_1_S))
+    put(L.P_RELEASE_S, getattr(ad, "release_after_s", RELEASE_AFTER_S) if n > 4 else 0.0)
+    put(L.P_SPARSE_EPS, getattr(ad, "sparsity_eps", SPARSITY_EPS) if n > 4 else 0.0)
+    put(L.P_SPARSE_LEAK, getattr(ad, "sparsity_leak_1_s", SPARSITY_LEAK_1_S) if n > 4 else 0.0)
     put(L.P_ARCH, ARCHITECTURES.index(architecture))
     put(L.P_PARAM, PARAMETRISATIONS.index(ad.parametrisation))
     return P
@@ -209,10 +235,11 @@ def initial_state(P: np.ndarray) -> np.ndarray:
     S[L.S_T_INNER] = -1.0
     S[L.S_ARMED] = 1.0
     S[L.S_QD] = 1.0
-    S[L.S_LAM_ATT:L.S_LAM_ATT + 4] = 1.0
-    S[L.S_LAM_POS:L.S_LAM_POS + 4] = 1.0
-    S[L.S_LAM_HAT:L.S_LAM_HAT + 4] = 1.0
-    V_M = P[L.P_VM:L.P_VM + 16].reshape(4, 4)
+    n = int(P[L.P_NROT])
+    S[L.S_LAM_ATT:L.S_LAM_ATT + n] = 1.0
+    S[L.S_LAM_POS:L.S_LAM_POS + n] = 1.0
+    S[L.S_LAM_HAT:L.S_LAM_HAT + n] = 1.0
+    V_M = P[L.P_VM:L.P_VM + 16].reshape(4, 4)   # hierarchical blocks: quad-X only (zero otherwise)
     S[L.S_LMM_FULL:L.S_LMM_FULL + 12] = eff.lambda_mm(V_M, np.ones(4)).ravel()
     S[L.S_LMM_SYM:L.S_LMM_SYM + 4] = P[L.P_BL:L.P_BL + 16].reshape(4, 4) @ np.ones(4)
     S[L.S_LTT:L.S_LTT + 4] = 0.5 * V_M.T @ np.ones(4)
@@ -260,7 +287,8 @@ class Controller:
         self.architecture = architecture
         self.P = build_parameters(vehicle, self.config, architecture)
         self.S = initial_state(self.P)
-        self._mix = np.zeros((4, 4))
+        self.n_rotors = vehicle.n_rotors
+        self._mix = np.zeros((4, L.MAX_ROTORS))
         self._ref = np.zeros(10)
         self._pos = np.zeros(3)
         self._vel = np.zeros(3)
@@ -277,8 +305,9 @@ class Controller:
     def start_in_hover(self, thrust_n) -> None:
         """Take over a vehicle already flying: the last sent rotor thrusts and the motor-lag
         model of the applied thrusts start at ``thrust_n`` (N, one value or one per rotor)."""
-        self.S[L.S_U:L.S_U + 4] = thrust_n
-        self.S[L.S_SLAG:L.S_SLAG + 4] = thrust_n
+        n = self.n_rotors
+        self.S[L.S_U:L.S_U + n] = thrust_n
+        self.S[L.S_SLAG:L.S_SLAG + n] = thrust_n
 
     def set_armed(self, armed: bool) -> None:
         self.S[L.S_ARMED] = 1.0 if armed else 0.0
@@ -325,8 +354,16 @@ class Controller:
         return self.update_inner(t_s, q_wxyz, omega_frd)
 
     # ---------------------------------------------------------------- outputs
-    thrust_n = _state_copy(L.S_U, 4, "Rotor thrusts (N) sent by the last inner step (after desaturation), a copy.")
-    command = _state_copy(L.S_CMD, 4, "Normalised motor commands (0..1) of the last inner step, a copy.")
+    @property
+    def thrust_n(self) -> np.ndarray:
+        """Rotor thrusts (N, n values) sent by the last inner step (after desaturation), a copy."""
+        return self.S[L.S_U:L.S_U + self.n_rotors].copy()
+
+    @property
+    def command(self) -> np.ndarray:
+        """Normalised motor commands (0..1, n values) of the last inner step, a copy."""
+        return self.S[L.S_CMD:L.S_CMD + self.n_rotors].copy()
+
     attitude_setpoint = _state_copy(L.S_QD, 4, "Desired attitude q_d [w, x, y, z] (FRD -> NED) of the last outer "
                                                "step, a copy.")
     rate_setpoint = _state_copy(L.S_WC, 3, "Body-rate command w_c (rad/s, FRD) of the last inner step, a copy.")
@@ -355,13 +392,14 @@ class Controller:
         # vertical force) are the same thing to the thrust channel: the mean
         # of λ̂ is reported as a collective, mass-ambiguous effectiveness, and
         # the per-rotor pattern (what the torques observe) separately.
-        lam = g(L.S_LAM_HAT, 4)
+        n = self.n_rotors
+        lam = g(L.S_LAM_HAT, n)
         coll = float(lam.mean())
 
         return Estimates(
-            lambda_hat=g(L.S_LAM_HAT, 4),
-            lambda_att=g(L.S_LAM_ATT, 4),
-            lambda_pos=g(L.S_LAM_POS, 4),
+            lambda_hat=g(L.S_LAM_HAT, n),
+            lambda_att=g(L.S_LAM_ATT, n),
+            lambda_pos=g(L.S_LAM_POS, n),
             theta_d_pos_n=g(L.S_TH_D_POS, 3),
             theta_d_att_n_m=g(L.S_TH_D_ATT, 3),
             theta_ap_pos=g(L.S_TH_AP_POS, 3),
@@ -371,6 +409,6 @@ class Controller:
             allocation_fallbacks=int(S[L.S_FALLBACKS]),
             rejected_inputs=int(S[L.S_REJECTED]),
             collective_hat=coll,
-            pattern_hat=lam / coll if coll > 0.0 else np.ones(4),
+            pattern_hat=lam / coll if coll > 0.0 else np.ones(n),
             allocation_static_steps=int(S[L.S_ALLOC_STATIC]),
         )

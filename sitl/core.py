@@ -130,6 +130,9 @@ class VehicleCore:
     """Plant + parameters + commander + timeline of one simulated vehicle (module docstring)."""
 
     def __init__(self, plant, *, options: SitlOptions | None = None, events=(), log=None, stats=None):
+        if plant.vehicle.n_rotors != 4:
+            raise ValueError(f"the MAVLink/DDS SITL flies quadrotors (PX4 quad-X outputs); vehicle "
+                             f"{plant.vehicle.name!r} has {plant.vehicle.n_rotors} rotors (use `pmrac-mav sim`)")
         self.plant = plant
         self.vehicle = plant.vehicle
         self.opt = options or SitlOptions()

@@ -1,4 +1,4 @@
-"""6-DOF rigid-body quadrotor dynamics, DESIGN §3 (thesis (12)).
+"""6-DOF rigid-body multirotor dynamics (4, 6 or 8 rotors), DESIGN §3 (thesis (12)).
 
 Everything the SITL integrates lives in one flat float64 state vector ``x``
 and one flat float64 parameter vector ``prm``; the kernels below are numba
@@ -10,7 +10,7 @@ State layout (``STATE_SIZE = 17``)::
     x[X_VEL   : X_VEL+3]    velocity NED (m/s)
     x[X_Q     : X_Q+4]      attitude quaternion [w, x, y, z] (Hamilton), R(q) maps FRD -> NED
     x[X_OMEGA : X_OMEGA+3]  body rates FRD (rad/s)
-    x[X_MOTOR : X_MOTOR+4]  motor thrust after the first-order lag, before efficiency (N)
+    x[X_MOTOR : X_MOTOR+n]  motor thrust after the first-order lag, before efficiency (N); n rotors of MAX_ROTORS slots
 
 Equations (DESIGN §3)::
 
@@ -48,7 +48,8 @@ import math
 import numpy as np
 
 from pmrac_mav.core.constants import G
-from pmrac_mav.core.mathk import cross3, mat3T_vec, mat3_vec, mat34_vec, quat_to_rotation
+from pmrac_mav.core.layout import MAX_ROTORS
+from pmrac_mav.core.mathk import cross3, mat3T_vec, mat3_vec, mat3n_vec, quat_to_rotation
 from pmrac_mav.jit import kernel
 
 # --- state layout --------------------------------------------------------------
@@ -57,7 +58,7 @@ X_VEL = 3
 X_Q = 6
 X_OMEGA = 10
 X_MOTOR = 13
-STATE_SIZE = 17
+STATE_SIZE = 13 + MAX_ROTORS
 RIGID_SIZE = 13
 """The first 13 entries (pos, vel, q, omega) are the RK4-integrated rigid body."""
 
@@ -67,11 +68,12 @@ PL_J = 1  # 9, inertia (kg m²), row-major 3x3, FRD
 PL_JINV = 10  # 9, inverse inertia, row-major
 PL_DFV = 19  # 9, linear drag D_fv (N s/m), body frame, row-major
 PL_DTW = 28  # 9, rotational damping D_tw (N m s/rad), row-major
-PL_WM = 37  # 12, moment map W_M (3x4, row-major): column i = [-y_i, x_i, s_i kappa]
-PL_TMAX = 49  # N, per-rotor max thrust
-PL_TAU_M = 50  # s, motor time constant
-PL_GROUND_Z = 51  # m, NED z of the ground plane
-PARAM_SIZE = 52
+PL_WM = 37  # 3*MAX_ROTORS, moment map W_M (3xn, row stride MAX_ROTORS): column i = [-y_i, x_i, s_i kappa]
+PL_TMAX = PL_WM + 3 * MAX_ROTORS  # N, per-rotor max thrust
+PL_TAU_M = PL_TMAX + 1  # s, motor time constant
+PL_GROUND_Z = PL_TAU_M + 1  # m, NED z of the ground plane
+PL_NROT = PL_GROUND_Z + 1  # number of rotors n
+PARAM_SIZE = PL_NROT + 1
 
 # --- work (scratch) layout ------------------------------------------------------
 W_K1 = 0  # 13, RK4 stage derivatives
@@ -79,13 +81,14 @@ W_K2 = 13
 W_K3 = 26
 W_K4 = 39
 W_XS = 52  # 13, stage state
-W_TM_HALF = 65  # 4, motor thrust at t + dt/2
-W_TM_END = 69  # 4, motor thrust at t + dt
-W_IMPACT = 73  # downward speed (m/s) removed by the ground clamp in the last step (0 if none)
-W_IMPACT_MAX = 74  # running max of W_IMPACT, maintained and reset by the caller (Plant)
-W_RESTING = 75  # 1.0 if the vehicle rests on the ground after the last step
-W_X0 = 76  # 7, start-of-step horizontal position (2) and quaternion (4), spare (1)
-WORK_SIZE = 84
+W_TM_HALF = 65  # MAX_ROTORS, motor thrust at t + dt/2
+W_TM_END = W_TM_HALF + MAX_ROTORS  # MAX_ROTORS, motor thrust at t + dt
+W_IMPACT = W_TM_END + MAX_ROTORS  # downward speed (m/s) removed by the ground clamp in the last step (0 if none)
+W_IMPACT_MAX = W_IMPACT + 1  # running max of W_IMPACT, maintained and reset by the caller (Plant)
+W_RESTING = W_IMPACT_MAX + 1  # 1.0 if the vehicle rests on the ground after the last step
+W_X0 = W_RESTING + 1  # 7, start-of-step horizontal position (2) and quaternion (4), spare (1)
+W_TACT = W_X0 + 7  # MAX_ROTORS, applied rotor thrusts of the current derivative (scratch)
+WORK_SIZE = W_TACT + MAX_ROTORS
 
 CRASH_OK = 0
 CRASH_TOUCHDOWN = 1
@@ -104,7 +107,7 @@ CRASH_REASONS = (
 
 # --- Python-side helpers (not in the hot path) ----------------------------------
 def moment_map(vehicle) -> np.ndarray:
-    """W_M (3x4) from the rotor geometry, DESIGN §2: column i = [-y_i, x_i, s_i·kappa]."""
+    """W_M (3xn) from the rotor geometry, DESIGN §2: column i = [-y_i, x_i, s_i·kappa]."""
     xy = vehicle.rotor_xy_m
     s = vehicle.spins
     return np.array([-xy[:, 1], xy[:, 0], s * vehicle.kappa_m], dtype=float)
@@ -117,8 +120,9 @@ def plant_params(vehicle, ground_z_m: float = 0.0) -> np.ndarray:
     Pure function of the vehicle; rebuild it (and copy it into the live array
     in place, ``prm[:] = plant_params(...)``) to change mass or inertia in flight.
     """
-    if vehicle.n_rotors != 4:
-        raise ValueError(f"the plant supports exactly 4 rotors, got {vehicle.n_rotors}")
+    n = vehicle.n_rotors
+    if not 1 <= n <= MAX_ROTORS:
+        raise ValueError(f"the plant supports 1..{MAX_ROTORS} rotors, got {n}")
     if not math.isfinite(ground_z_m):
         raise ValueError(f"ground_z_m must be finite, got {ground_z_m!r}")
     J = vehicle.inertia
@@ -128,7 +132,10 @@ def plant_params(vehicle, ground_z_m: float = 0.0) -> np.ndarray:
     prm[PL_JINV:PL_JINV + 9] = np.linalg.inv(J).ravel()
     prm[PL_DFV:PL_DFV + 9] = vehicle.drag_lin.ravel()
     prm[PL_DTW:PL_DTW + 9] = vehicle.drag_rot.ravel()
-    prm[PL_WM:PL_WM + 12] = moment_map(vehicle).ravel()
+    W = moment_map(vehicle)
+    for k in range(3):
+        prm[PL_WM + MAX_ROTORS * k:PL_WM + MAX_ROTORS * k + n] = W[k]
+    prm[PL_NROT] = n
     prm[PL_TMAX] = vehicle.thrust_max_n
     prm[PL_TAU_M] = vehicle.motor_tau_s
     prm[PL_GROUND_Z] = ground_z_m
@@ -142,14 +149,15 @@ def new_work() -> np.ndarray:
 
 def make_state(pos_ned_m=(0.0, 0.0, 0.0), vel_ned_m_s=(0.0, 0.0, 0.0), q_wxyz=(1.0, 0.0, 0.0, 0.0),
                omega_frd_rad_s=(0.0, 0.0, 0.0), motor_thrust_n=(0.0, 0.0, 0.0, 0.0)) -> np.ndarray:
-    """A state vector from its parts (q is normalised)."""
+    """A state vector from its parts (q is normalised; one motor thrust per rotor)."""
     x = np.zeros(STATE_SIZE, dtype=float)
     x[X_POS:X_POS + 3] = pos_ned_m
     x[X_VEL:X_VEL + 3] = vel_ned_m_s
     q = np.asarray(q_wxyz, dtype=float)
     x[X_Q:X_Q + 4] = q / np.linalg.norm(q)
     x[X_OMEGA:X_OMEGA + 3] = omega_frd_rad_s
-    x[X_MOTOR:X_MOTOR + 4] = motor_thrust_n
+    m = np.asarray(motor_thrust_n, dtype=float).ravel()
+    x[X_MOTOR:X_MOTOR + m.size] = m
     return x
 
 
@@ -167,7 +175,7 @@ def rotation_ned_frd(q_wxyz) -> np.ndarray:
 # --- kernels ----------------------------------------------------------------------
 @kernel
 def _deriv(s, so, tm, to, lam, wind, fext, text, prm, out, oo):
-    """Rigid-body derivative of s[so:so+13] with motor thrust tm[to:to+4] into out[oo:oo+13]."""
+    """Rigid-body derivative of s[so:so+13] with motor thrust tm[to:to+n] into out[oo:oo+13]."""
     vx = s[so + 3]
     vy = s[so + 4]
     vz = s[so + 5]
@@ -183,12 +191,13 @@ def _deriv(s, so, tm, to, lam, wind, fext, text, prm, out, oo):
     inv = 1.0 / math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
     R = quat_to_rotation(qw * inv, qx * inv, qy * inv, qz * inv)
 
-    # applied thrust T_act,i = lam_i T_m,i
-    t0 = lam[0] * tm[to]
-    t1 = lam[1] * tm[to + 1]
-    t2 = lam[2] * tm[to + 2]
-    t3 = lam[3] * tm[to + 3]
-    tsum = t0 + t1 + t2 + t3
+    # applied thrust T_act,i = lam_i T_m,i (into the work scratch: out is the work array)
+    nr = int(prm[PL_NROT])
+    tact = out[W_TACT:W_TACT + MAX_ROTORS]
+    tsum = 0.0
+    for i in range(nr):
+        tact[i] = lam[i] * tm[to + i]
+        tsum += tact[i]
 
     # drag on the air-relative velocity, in the body frame: D_fv Rᵀ (v - w)
     ub, vb, wb = mat3T_vec(R, 0, vx - wind[0], vy - wind[1], vz - wind[2])
@@ -216,7 +225,7 @@ def _deriv(s, so, tm, to, lam, wind, fext, text, prm, out, oo):
     # J w_dot = -w × J w - D_tw w + W_M T_act + tau_ext
     jx, jy, jz = mat3_vec(prm, PL_J, p, q, r)
     gx, gy, gz = cross3(p, q, r, jx, jy, jz)
-    tx, ty, tz = mat34_vec(prm, PL_WM, t0, t1, t2, t3)
+    tx, ty, tz = mat3n_vec(prm, PL_WM, MAX_ROTORS, nr, tact)
     dx, dy, dz = mat3_vec(prm, PL_DTW, p, q, r)
     wx, wy, wz = mat3_vec(prm, PL_JINV, tx - gx - dx + text[0], ty - gy - dy + text[1], tz - gz - dz + text[2])
     out[oo + 10] = wx
@@ -228,8 +237,8 @@ def _deriv(s, so, tm, to, lam, wind, fext, text, prm, out, oo):
 def rk4_step(x, cmd_thrust_n, lam, wind_ned, force_ext_ned, torque_ext_frd, prm, dt, work):
     """Advance ``x`` by one fixed RK4 step of ``dt`` seconds, in place.
 
-    ``cmd_thrust_n`` (4,) is the commanded per-rotor thrust (N), clipped to
-    ``[0, T_max]`` (NaN counts as 0) and held over the step; ``lam`` (4,) the
+    ``cmd_thrust_n`` (n,) is the commanded per-rotor thrust (N), clipped to
+    ``[0, T_max]`` (NaN counts as 0) and held over the step; ``lam`` (n,) the
     true rotor efficiencies; ``wind_ned`` (3,) the wind (m/s) held over the
     step; ``force_ext_ned`` (3, N) and ``torque_ext_frd`` (3, N m) external
     disturbances d_f, d_tau; ``work`` a :func:`new_work` scratch array.
@@ -244,7 +253,8 @@ def rk4_step(x, cmd_thrust_n, lam, wind_ned, force_ext_ned, torque_ext_frd, prm,
     else:
         e_half = 0.0
     e_full = e_half * e_half
-    for i in range(4):
+    nr = int(prm[PL_NROT])
+    for i in range(nr):
         c = cmd_thrust_n[i]
         if not (c >= 0.0):  # negative or NaN
             c = 0.0
@@ -274,7 +284,7 @@ def rk4_step(x, cmd_thrust_n, lam, wind_ned, force_ext_ned, torque_ext_frd, prm,
     h6 = dt / 6.0
     for j in range(RIGID_SIZE):
         x[j] += h6 * (work[W_K1 + j] + 2.0 * (work[W_K2 + j] + work[W_K3 + j]) + work[W_K4 + j])
-    for i in range(4):
+    for i in range(nr):
         x[X_MOTOR + i] = work[W_TM_END + i]
 
     # renormalise q
@@ -330,8 +340,9 @@ def specific_force_frd(x, lam, wind_ned, force_ext_ned, prm, resting, out3):
         return
     ub, vb, wb = mat3T_vec(R, 0, x[X_VEL] - wind_ned[0], x[X_VEL + 1] - wind_ned[1], x[X_VEL + 2] - wind_ned[2])
     d0, d1, d2 = mat3_vec(prm, PL_DFV, ub, vb, wb)
-    tsum = (lam[0] * x[X_MOTOR] + lam[1] * x[X_MOTOR + 1] + lam[2] * x[X_MOTOR + 2]
-            + lam[3] * x[X_MOTOR + 3])
+    tsum = 0.0
+    for i in range(int(prm[PL_NROT])):
+        tsum += lam[i] * x[X_MOTOR + i]
     f0 = force_ext_ned[0]
     f1 = force_ext_ned[1]
     f2 = force_ext_ned[2]

@@ -68,9 +68,10 @@ def advance(x, cmd, lam, lam_target, lam_rate, wind_state, wind_prm, wind_noise,
     ``accel3``; the truth at ``t + dt`` into the sensor history.
     """
     contact = 0
+    nr = lam.shape[0]
     for k in range(n):
         t = (step0 + k) * dt
-        for j in range(4):
+        for j in range(nr):
             rate = lam_rate[j]
             if rate > 0.0:
                 d = lam_target[j] - lam[j]
@@ -123,10 +124,11 @@ class Plant:
         self.prm = plant_params(vehicle, self.ground_z_m)
         self.x = np.zeros(STATE_SIZE)
         self.work = new_work()
-        self.lam = np.ones(4)
-        self.lam_target = np.ones(4)
-        self.lam_rate = np.zeros(4)
-        self.cmd = np.zeros(4)
+        self.n_rotors = nr = vehicle.n_rotors
+        self.lam = np.ones(nr)
+        self.lam_target = np.ones(nr)
+        self.lam_rate = np.zeros(nr)
+        self.cmd = np.zeros(nr)
         self.force_ext_ned = np.zeros(3)
         self.torque_ext_frd = np.zeros(3)
         self.accel_frd = np.zeros(3)
@@ -141,7 +143,7 @@ class Plant:
 
     # --- lifecycle -------------------------------------------------------------------
     def reset(self, pos_ned=(0.0, 0.0, 0.0), yaw_rad: float = 0.0, *, vel_ned_m_s=(0.0, 0.0, 0.0),
-              motor_thrust_n=(0.0, 0.0, 0.0, 0.0)) -> None:
+              motor_thrust_n=0.0) -> None:
         """Back to t = 0 at ``pos_ned`` (clamped to the ground), level, at rest.
 
         Keeps the vehicle (including a changed mass) and the wind settings
@@ -149,11 +151,13 @@ class Plant:
         restores nominal efficiencies; clears crash state, history, external
         disturbances and the command.  ``motor_thrust_n``
         sets the initial lagged motor thrust (e.g. hover thrust for an
-        airborne start).
+        airborne start; one value for all rotors or one per rotor).
         """
         pos = _finite_vec(pos_ned, 3, "initial position (m)")
         pos[2] = min(pos[2], self.ground_z_m)
-        motors = _finite_vec(motor_thrust_n, 4, "initial motor thrust (N)")
+        m = np.asarray(motor_thrust_n, dtype=float).reshape(-1)
+        motors = _finite_vec(np.full(self.n_rotors, m[0]) if m.size == 1 else m, self.n_rotors,
+                             "initial motor thrust (N)")
         self.x[:] = make_state(pos, _finite_vec(vel_ned_m_s, 3, "initial velocity (m/s)"),
                                quat_from_yaw(float(yaw_rad)), (0.0, 0.0, 0.0),
                                np.clip(motors, 0.0, self.vehicle.thrust_max_n))
@@ -177,7 +181,7 @@ class Plant:
         self.sensors.push(0.0, self.x, self.accel_frd)
 
     def _vertical_accel(self) -> float:
-        tsum = float(np.dot(self.lam, self.x[X_MOTOR:X_MOTOR + 4]))
+        tsum = float(np.dot(self.lam, self.x[X_MOTOR:X_MOTOR + self.n_rotors]))
         q = self.x[X_Q:X_Q + 4]
         r22 = 1.0 - 2.0 * (q[1] ** 2 + q[2] ** 2)
         return G - tsum * r22 / self.vehicle.mass_kg + self.force_ext_ned[2] / self.vehicle.mass_kg
@@ -188,14 +192,15 @@ class Plant:
         return self.step_count * self.dt_s
 
     def step(self, thrust_cmd_n, n: int = 1) -> None:
-        """Advance ``n`` physics steps holding the per-rotor thrust command (N, (4,)).
+        """Advance ``n`` physics steps holding the per-rotor thrust command (N, one per rotor).
 
         Non-finite entries mean "motor stopped" (0 N) and are counted in
         ``nonfinite_cmd_count``; values are clipped to [0, T_max] by the motors.
         """
         cmd = np.asarray(thrust_cmd_n, dtype=float).reshape(-1)
-        if cmd.shape != (4,):
-            raise ValueError(f"thrust command must have 4 values (rotors 1..4), got {cmd.shape[0]}")
+        if cmd.shape != (self.n_rotors,):
+            raise ValueError(f"thrust command must have {self.n_rotors} values (rotors 1..{self.n_rotors}), "
+                             f"got {cmd.shape[0]}")
         n = int(n)
         if n < 0:
             raise ValueError(f"step count must be >= 0, got {n}")
@@ -231,12 +236,12 @@ class Plant:
     @property
     def motor_thrust_n(self) -> np.ndarray:
         """Lagged motor thrust (N), before efficiency."""
-        return self.x[X_MOTOR:X_MOTOR + 4].copy()
+        return self.x[X_MOTOR:X_MOTOR + self.n_rotors].copy()
 
     @property
     def applied_thrust_n(self) -> np.ndarray:
         """Thrust actually produced (N): efficiency x motor thrust."""
-        return self.lam * self.x[X_MOTOR:X_MOTOR + 4]
+        return self.lam * self.x[X_MOTOR:X_MOTOR + self.n_rotors]
 
     @property
     def on_ground(self) -> bool:
@@ -250,15 +255,15 @@ class Plant:
     # --- faults ----------------------------------------------------------------------
     @property
     def efficiency(self) -> np.ndarray:
-        """True rotor efficiencies lambda (4,), read-only view; use set_efficiency()."""
+        """True rotor efficiencies lambda (n,), read-only view; use set_efficiency()."""
         v = self.lam.view()
         v.flags.writeable = False
         return v
 
-    @staticmethod
-    def _check_rotor(rotor_index0) -> int:
-        if isinstance(rotor_index0, bool) or int(rotor_index0) != rotor_index0 or not 0 <= rotor_index0 < 4:
-            raise ValueError(f"rotor index must be 0..3 (0-based; rotor 1 = 0), got {rotor_index0!r}")
+    def _check_rotor(self, rotor_index0) -> int:
+        n = self.n_rotors
+        if isinstance(rotor_index0, bool) or int(rotor_index0) != rotor_index0 or not 0 <= rotor_index0 < n:
+            raise ValueError(f"rotor index must be 0..{n - 1} (0-based; rotor 1 = 0), got {rotor_index0!r}")
         return int(rotor_index0)
 
     @staticmethod

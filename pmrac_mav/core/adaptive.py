@@ -28,8 +28,9 @@ import math
 
 from ..jit import kernel
 from .constants import G
-from .mathk import cross3, mat3T_vec, mat3_vec, mat34T_vec, mat34_vec, mat4T_vec, mat4_vec
+from .mathk import cross3, mat3T_vec, mat3_vec, mat34_vec, mat3n_col_dot, mat3n_vec, mat4T_vec, mat4_vec
 from .layout import (
+    MAX_ROTORS, P_NROT, P_SPARSE_EPS, P_SPARSE_LEAK, S_SCR,
     P_AP_MAX_ATT, P_AP_MAX_POS, P_BL, P_BLINV, P_D_MAX_ATT, P_D_MAX_POS, P_DFV, P_DM, P_DTW,
     P_D_LEAK_D, P_DZ_ATT, P_DZ_POS, P_EMOD, P_F2D, P_G_AP_ATT, P_G_AP_POS, P_G_D_ATT, P_G_D_POS,
     P_G_L_ATT, P_G_L_POS, P_J, P_JINV, P_LAM_HORIZ, P_KPRED_ATT, P_KPRED_POS, P_LMAX, P_LMIN, P_MASS,
@@ -161,7 +162,7 @@ def predictor_reset(S, i_hat, i_err, x0, x1, x2):
 def clip_lambda(lam, P):
     lo = P[P_LMIN]
     hi = P[P_LMAX]
-    for i in range(4):
+    for i in range(int(P[P_NROT])):
         if lam[i] < lo:
             lam[i] = lo
         elif lam[i] > hi:
@@ -188,11 +189,11 @@ def torque_hat(S, P, param, s):
     t0 = 0.0
     t1 = 0.0
     t2 = 0.0
-    for i in range(4):
+    for i in range(int(P[P_NROT])):
         a = S[S_LAM_ATT + i] * s[i]
         t0 += P[P_WM + i] * a
-        t1 += P[P_WM + 4 + i] * a
-        t2 += P[P_WM + 8 + i] * a
+        t1 += P[P_WM + MAX_ROTORS + i] * a
+        t2 += P[P_WM + 2 * MAX_ROTORS + i] * a
     return t0, t1, t2
 
 
@@ -239,7 +240,7 @@ def attitude_predictor(S, P, param, wx, wy, wz, s_avg, dt, adapt):
     gl = P[P_G_L_ATT]
     if gl <= 0.0:
         return
-    lam = S[S_LAM_ATT:S_LAM_ATT + 4]
+    lam = S[S_LAM_ATT:S_LAM_ATT + MAX_ROTORS]
     if param == PARAM_FULL:
         # Λ̂_MM' = Γ_Λ D_M U_Mrᵀ J⁻¹ e sᵀ V_M, clipped to its box
         r0, r1, r2 = mat3T_vec(P, P_UMR, b0, b1, b2)
@@ -264,8 +265,10 @@ def attitude_predictor(S, P, param, wx, wy, wz, s_avg, dt, adapt):
         clip_lambda(lam, P)
         return
     # g_i = s_i (W_Mᵀ J⁻¹ e)_i
-    a0, a1, a2, a3 = mat34T_vec(P, P_WM, b0, b1, b2)
-    g = (s_avg[0] * a0, s_avg[1] * a1, s_avg[2] * a2, s_avg[3] * a3)
+    nr = int(P[P_NROT])
+    g = S[S_SCR:S_SCR + MAX_ROTORS]
+    for i in range(nr):
+        g[i] = s_avg[i] * mat3n_col_dot(P, P_WM, MAX_ROTORS, i, b0, b1, b2)
     if param == PARAM_SYMMETRIC:
         # λ̂_MM += dt Γ B_Λ⁻ᵀ g ; λ̂ = B_Λ⁻¹ λ̂_MM ; saturate in rotor space ; λ̂_MM = B_Λ λ̂
         dm = mat4T_vec(P, P_BLINV, g)
@@ -277,9 +280,48 @@ def attitude_predictor(S, P, param, wx, wy, wz, s_avg, dt, adapt):
         clip_lambda(lam, P)
         set_lmm_sym(S, P, lam)
         return
-    for i in range(4):
-        lam[i] += dt * gl * g[i]
+    if nr > 4 and P[P_SPARSE_EPS] > 0.0:
+        sparse_update(lam, P, g, gl, dt, P[P_SPARSE_LEAK])
+    else:
+        for i in range(nr):
+            lam[i] += dt * gl * g[i]
     clip_lambda(lam, P)
+
+
+@kernel
+def sparse_update(lam, P, g, gl, dt, leak):
+    """Over-actuated vehicles (n > 4): the per-rotor λ̂ step with re-weighted gains and leakage.
+
+    With more rotors than the four observed wrench components (thrust and
+    three moments), one thrust pattern leaves n - 4 directions of ``λ``
+    unobservable, and the plain gradient law settles on the minimum-norm
+    explanation: a lost rotor of a hexa-X reads ``λ̂ ≈ 1 - 4/6`` and its
+    deficit is spread over the others, for good.  Two terms favour the sparse
+    explanation (few rotors off nominal), as re-weighted least squares does
+    for sparse recovery (FOCUSS: Gorodnitsky & Rao, IEEE Trans. Signal
+    Processing 45(3), 1997; re-weighted ℓ1: Candès, Wakin & Boyd, J. Fourier
+    Anal. Appl. 14, 2008), with ``d_i = |1 - λ̂_i|`` and
+    ``w_i = (ε + d_i) / (ε + max_j d_j)`` (``ε = P_SPARSE_EPS``):
+
+    - the gradient step of rotor i is scaled by ``w_i`` (the most deviated
+      rotor keeps the full gain);
+    - with ``leak`` (``P_SPARSE_LEAK``, 1/s; the attitude law only) every
+      ``λ̂_i`` leaks towards 1 at ``leak (λ̂_i - 1) (1/w_i - 1)``: none for the
+      rotor that explains the data, an ℓ1-like pull (``≈ leak (ε + d_max)``)
+      for the others.  In the observed directions the gradient dominates; in
+      the unobserved ones the leakage picks the sparse solution.
+
+    Multiplies ``g`` by ``w`` and updates ``lam`` (not clipped).
+    """
+    eps = P[P_SPARSE_EPS]
+    nr = int(P[P_NROT])
+    dmax = 0.0
+    for i in range(nr):
+        dmax = max(dmax, abs(1.0 - lam[i]))
+    for i in range(nr):
+        w = (eps + abs(1.0 - lam[i])) / (eps + dmax)
+        g[i] *= w
+        lam[i] += dt * (gl * g[i] - leak * (lam[i] - 1.0) * (1.0 / w - 1.0))
 
 
 @kernel
@@ -374,9 +416,10 @@ def position_predictor(S, P, unified, vx, vy, vz, dt, adapt):
     v1 = S[S_V_PREV + 1]
     v2 = S[S_V_PREV + 2]
     # per-rotor collective effectiveness used by the force estimate
-    lam = S[S_LAM_ATT:S_LAM_ATT + 4] if unified else S[S_LAM_POS:S_LAM_POS + 4]
+    nr = int(P[P_NROT])
+    lam = S[S_LAM_ATT:S_LAM_ATT + MAX_ROTORS] if unified else S[S_LAM_POS:S_LAM_POS + MAX_ROTORS]
     # the interval's average applied force N λ̂
-    f0, f1, f2 = mat34_vec(S, S_N_PREV, lam[0], lam[1], lam[2], lam[3])
+    f0, f1, f2 = mat3n_vec(S, S_N_PREV, MAX_ROTORS, nr, lam)
     F0 = (f0 + v0 * S[S_TH_AP_POS] + S[S_TH_D_POS] - P[P_DFV] * v0) / m
     F1 = (f1 + v1 * S[S_TH_AP_POS + 1] + S[S_TH_D_POS + 1] - P[P_DFV + 1] * v1) / m
     F2 = (f2 + v2 * S[S_TH_AP_POS + 2] + S[S_TH_D_POS + 2] - P[P_DFV + 2] * v2) / m + G
@@ -402,10 +445,15 @@ def position_predictor(S, P, unified, vx, vy, vz, dt, adapt):
     b0 *= P[P_LAM_HORIZ]
     b1 *= P[P_LAM_HORIZ]
     # Nᵀ e / m  (per rotor)
-    g = mat34T_vec(S, S_N_PREV, b0, b1, b2)
+    g = S[S_SCR:S_SCR + MAX_ROTORS]
+    for i in range(nr):
+        g[i] = mat3n_col_dot(S, S_N_PREV, MAX_ROTORS, i, b0, b1, b2)
     if unified:
-        for i in range(4):
-            lam[i] += dt * gl * g[i]
+        if nr > 4 and P[P_SPARSE_EPS] > 0.0:
+            sparse_update(lam, P, g, gl, dt, 0.0)
+        else:
+            for i in range(nr):
+                lam[i] += dt * gl * g[i]
         clip_lambda(lam, P)
         return
     # Λ̂_TT += dt Γ_T 2 V_Mᵀ g ; λ̂_p = 2 V_M Λ̂_TTᵀ ; saturate ; back

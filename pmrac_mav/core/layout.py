@@ -8,6 +8,15 @@ constant is the offset of a block; the comment gives its size, unit and shape
 
 from __future__ import annotations
 
+MAX_ROTORS = 8
+"""Per-rotor blocks have this many slots; the vehicle's rotor count ``n`` is ``P[P_NROT]`` and
+every per-rotor loop runs over ``n`` (slots ``n..MAX_ROTORS-1`` stay 0).  Matrices with a rotor
+index are stored row-major with row stride ``MAX_ROTORS`` (``R = MAX_ROTORS`` below)."""
+R = MAX_ROTORS
+HIER_ROTORS = 4
+"""The hierarchical architecture's blocks (V_M, B_Λ, Λ̂_TT, the 12-parameter Λ̂_MM) are quad-X
+only: the structure (27) ``Λ̂ = D + 1 vᵀ`` needs the ±½ basis (docs/ADAPTIVE_EDGES.md)."""
+
 
 class _Blocks:
     def __init__(self) -> None:
@@ -23,6 +32,7 @@ class _Blocks:
 
 # ---------------------------------------------------------------- parameters
 _p = _Blocks()
+P_NROT = _p("n_rotors", 1)             # number of rotors n (4, 6 or 8)
 P_MASS = _p("mass", 1)                 # kg
 P_J = _p("J", 9)                       # kg m², 3×3
 P_JINV = _p("Jinv", 9)                 # 3×3
@@ -43,12 +53,13 @@ P_KW = _p("kw", 3)
 P_KIW = _p("kiw", 3)
 P_XIW_MAX = _p("xiw_max", 3)
 P_WFF_TAU = _p("wff_tau", 1)           # s, 0 = no J w_c_dot feed-forward
-P_WM = _p("W_M", 12)                   # 3×4
-P_B4INV = _p("B4inv", 16)              # 4×4: [T_c, l, m, n] -> T
+P_WM = _p("W_M", 3 * R)                # 3×n, row stride R
+P_B4INV = _p("B4inv", 4 * R)           # n×4 (row i at 4 i): pinv([1ᵀ; W_M]), [T_c, l, m, n] -> T
+P_B4 = _p("B4", 4 * R)                 # 4×n, row stride R: [1ᵀ; W_M]
 P_TMAX = _p("T_max", 1)                # N
 P_THR_FAC = _p("thr_fac", 1)           # thrust-curve factor f
 P_TAU_M = _p("tau_m", 1)               # s, motor lag used by the predictor (0 = none)
-P_VM = _p("V_M", 16)                   # 4×4, columns: roll, pitch, yaw, null
+P_VM = _p("V_M", 16)                   # 4×4, columns: roll, pitch, yaw, null (hierarchical: quad)
 P_UMR = _p("U_Mr", 9)                  # 3×3
 P_DM = _p("D_M", 3)
 P_BL = _p("B_L", 16)                   # B_Λ (22), 4×4
@@ -84,6 +95,9 @@ P_ALLOC_LMIN = _p("alloc_lam_min", 1)  # floor of λ̂ seen by the allocator (es
 P_CANCEL_W = _p("cancel_w", 1)         # rad/s, bandwidth of the disturbance cancellation in f_c (0 = unfiltered)
 P_LAM_HORIZ = _p("lam_horiz", 1)       # weight of the horizontal predictor error in the thrust-channel λ̂ law
 P_D_LEAK_D = _p("d_leak_d", 1)         # 1/s, leakage of θ̂_d,pos,D towards 0
+P_RELEASE_S = _p("release_s", 1)       # s, λ̂ below the allocation floor this long releases the rotor (0 = never)
+P_SPARSE_EPS = _p("sparse_eps", 1)     # ε of the deviation-weighted λ̂ gains (n > 4; 0 = plain gradient)
+P_SPARSE_LEAK = _p("sparse_leak", 1)   # 1/s, re-weighted leakage of λ̂ towards 1 (n > 4)
 P_SIZE = _p.size
 
 ARCH_BASELINE, ARCH_UNIFIED, ARCH_HIERARCHICAL = 0, 1, 2
@@ -105,16 +119,16 @@ S_WC = _s("w_c", 3)                    # rad/s, rate command
 S_WC_DOT = _s("w_c_dot", 3)            # filtered derivative
 S_TAU = _s("tau_c", 3)                 # N m, torque request after augmentation
 S_TC = _s("T_c", 1)                    # N, collective thrust request
-S_U = _s("u", 4)                       # N, rotor thrusts sent (after desaturation) = s
-S_SLAG = _s("s_lag", 4)                # N, motor-lag model of the applied thrusts
-S_SAVG = _s("s_avg", 4)                # N, applied thrust averaged over the last inner interval
-S_CMD = _s("cmd", 4)                   # normalised motor commands
+S_U = _s("u", R)                       # N, rotor thrusts sent (after desaturation) = s
+S_SLAG = _s("s_lag", R)                # N, motor-lag model of the applied thrusts
+S_SAVG = _s("s_avg", R)                # N, applied thrust averaged over the last inner interval
+S_CMD = _s("cmd", R)                   # normalised motor commands
 S_W_PREV = _s("w_prev", 3)             # rad/s, last measured rate
 S_W_HAT = _s("w_hat", 3)               # attitude predictor state
 S_E_ATT = _s("e_att", 3)               # rad/s, attitude predictor error
 S_TH_AP_ATT = _s("th_ap_att", 3)
 S_TH_D_ATT = _s("th_d_att", 3)         # N m
-S_LAM_ATT = _s("lam_att", 4)           # per-rotor λ̂ of the attitude channel (diag/symmetric)
+S_LAM_ATT = _s("lam_att", R)           # per-rotor λ̂ of the attitude channel (diag/symmetric)
 S_LMM_SYM = _s("lmm_sym", 4)           # λ̂_MM (24)
 S_LMM_FULL = _s("lmm_full", 12)        # Λ̂_MM (3×4)
 S_V_PREV = _s("v_prev", 3)
@@ -123,11 +137,11 @@ S_E_POS = _s("e_pos", 3)
 S_TH_AP_POS = _s("th_ap_pos", 3)
 S_TH_D_POS = _s("th_d_pos", 3)         # N
 S_LTT = _s("l_tt", 4)                  # Λ̂_TT (1×4)
-S_LAM_POS = _s("lam_pos", 4)           # unified: per-rotor λ̂ (shared) — hierarchical: 2 V_M Λ̂_TTᵀ
-S_NACC = _s("n_acc", 12)               # ∫ (-R e3) s_avgᵀ dt over the outer interval, 3×4
+S_LAM_POS = _s("lam_pos", R)           # unified: per-rotor λ̂ (shared) — hierarchical: 2 V_M Λ̂_TTᵀ
+S_NACC = _s("n_acc", 3 * R)            # ∫ (-R e3) s_avgᵀ dt over the outer interval, 3×n, row stride R
 S_NACC_T = _s("n_acc_t", 1)            # s, its duration
-S_N_PREV = _s("n_prev", 12)            # the average used for the last position forcing
-S_LAM_HAT = _s("lam_hat", 4)           # diag(Λ̂) reported per rotor
+S_N_PREV = _s("n_prev", 3 * R)         # the average used for the last position forcing
+S_LAM_HAT = _s("lam_hat", R)           # diag(Λ̂) reported per rotor
 S_DINV = _s("Dinv", 4)                 # allocation: D⁻¹
 S_SMV = _s("sm_v", 4)                  # allocation: v of D + r vᵀ
 S_FALLBACKS = _s("fallbacks", 1)       # count of Sherman–Morrison fallbacks
@@ -137,8 +151,13 @@ S_PRED_INIT = _s("pred_init", 1)       # 1 once predictors are initialised
 S_REF = _s("ref", 10)                  # last reference: p, v, a, yaw
 S_TILT_LIMITED = _s("tilt_limited", 1)  # 1 if the last outer step clipped f_c by the tilt/thrust limit
 S_THD_POS_F = _s("th_d_pos_f", 3)     # N, low-pass of θ̂_d,pos used in f_c
-S_LAM_ALLOC = _s("lam_alloc", 8)       # λ̂_att, λ̂_pos floored for the allocator (scratch)
+S_LAM_ALLOC = _s("lam_alloc", 2 * R)   # λ̂_att, λ̂_pos floored for the allocator (scratch), R each
 S_ALLOC_STATIC = _s("alloc_static", 1) # count of inner steps allocated with the static mixer (infeasible Λ̂⁻¹ demand)
+S_LOW_T = _s("low_t", R)               # s, how long each rotor's λ̂ has been below the allocation floor
+S_PROBE = _s("probe", R)               # N, command of a released rotor (0: not released)
+S_FIX = _s("fix", R)                   # N, allocation: command of a rotor fixed (released or at a limit), -1 free
+S_SCR = _s("scr", R)                   # per-rotor scratch of the adaptive laws
+S_GI = _s("gi", 32)                    # allocation scratch: B_4 W² B_4ᵀ and its inverse (4×4 each)
 S_SIZE = _s.size
 
 # ----------------------------------------------------------------- reference

@@ -170,6 +170,29 @@ def mat34T_vec(A, i, x0, x1, x2):
 
 
 @kernel
+def mat3n_vec(A, i, stride, n, x):
+    """``A x`` (a 3-tuple) for the 3×n matrix at ``A[i:]`` with row stride ``stride``; ``x``: n values.
+
+    Summed left to right from 0: for n = 4 the same arithmetic as :func:`mat34_vec`."""
+    c0 = 0.0
+    c1 = 0.0
+    c2 = 0.0
+    for j in range(n):
+        c0 += A[i + j] * x[j]
+        c1 += A[i + stride + j] * x[j]
+        c2 += A[i + 2 * stride + j] * x[j]
+    return c0, c1, c2
+
+
+@kernel
+def mat3n_col_dot(A, i, stride, j, y0, y1, y2):
+    """``(Aᵀ y)_j`` = column ``j`` of the 3×n matrix at ``A[i:]`` (row stride ``stride``) dotted with ``y``.
+
+    Same arithmetic as one entry of :func:`mat34T_vec`."""
+    return A[i + j] * y0 + A[i + stride + j] * y1 + A[i + 2 * stride + j] * y2
+
+
+@kernel
 def _mat4_apply(A, i, row_stride, col_stride, x):
     """``Σ_j A[i + row_stride k + col_stride j] x_j`` for k = 0..3, summed in j order (a 4-tuple)."""
     c0 = 0.0

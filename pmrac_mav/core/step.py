@@ -16,6 +16,7 @@ from .adaptive import attitude_predictor, position_predictor, combine_hierarchic
 from .allocation import allocate, sherman_morrison_setup, thrust_to_command
 from .baseline import attitude_loop, desired_attitude, limit_force, position_loop, rate_loop
 from .layout import (
+    MAX_ROTORS, P_NROT, P_RELEASE_S, S_LOW_T, S_PROBE, P_B4INV,
     ARCH_BASELINE, ARCH_HIERARCHICAL, ARCH_UNIFIED, P_ALLOC_LMIN, P_ARCH, P_CANCEL_W, P_DT_MAX, P_DT_MIN, P_FMAX, P_PARAM,
     P_TAU_M, P_THR_FAC, P_TMAX, PARAM_DIAGONAL, REF_YAW,
     S_ALLOC_STATIC, S_ARMED, S_CMD, S_FC, S_FC_BL, S_FROZEN, S_LAM_ALLOC, S_LAM_ATT, S_LAM_HAT, S_LAM_POS, S_LANDED, S_NACC,
@@ -100,7 +101,7 @@ def outer_step(S, P, t, pos, vel, q, ref):
     # (no inner sample since the last outer one) the predictor only re-syncs
     have_n = S[S_NACC_T] > 0.0
     if have_n:
-        for j in range(12):
+        for j in range(3 * MAX_ROTORS):
             S[S_N_PREV + j] = S[S_NACC + j] / S[S_NACC_T]
             S[S_NACC + j] = 0.0
         S[S_NACC_T] = 0.0
@@ -129,6 +130,36 @@ def outer_step(S, P, t, pos, vel, q, ref):
 
 
 @kernel
+def release_rotors(S, P, Tc, l, m, yaw, dt, lam_alloc):
+    """Over-actuated vehicles (n > 4): release a rotor that stays estimated lost.
+
+    A rotor whose attitude-channel ``λ̂`` has been below the allocation floor
+    for ``P_RELEASE_S`` seconds is released: the generalised inverse gets
+    weight 0 for it (the others carry its share) and it is commanded with a
+    probe thrust, its nominal static share ``(B_4⁺ ν)_i``, so that it shows —
+    and ``λ̂`` learns — as soon as it works again; once ``λ̂`` is back above
+    the floor it rejoins.  ``lam_alloc[i]`` of a released rotor becomes its
+    unfloored ``λ̂`` (the allocator takes ``λ̂_i p_i`` off ``ν``).  Shorter
+    dips keep the floor (a short outage on a quad, docs/ADAPTIVE_EDGES.md).
+    """
+    nr = int(P[P_NROT])
+    hold = P[P_RELEASE_S]
+    lo = P[P_ALLOC_LMIN]
+    for i in range(nr):
+        lam = S[S_LAM_ATT + i]
+        if lam < lo:
+            S[S_LOW_T + i] += dt
+        else:
+            S[S_LOW_T + i] = 0.0
+        S[S_PROBE + i] = 0.0
+        if hold > 0.0 and S[S_LOW_T + i] >= hold:
+            p = clamp(Tc / nr, 0.0, P[P_TMAX])
+            if p > 0.0:
+                S[S_PROBE + i] = p
+                lam_alloc[i] = 0.0
+
+
+@kernel
 def inner_step(S, P, t, q, omega, mix):
     """Attitude and rate loops (15), attitude P-MRAC (§5.1), adaptive allocation (§6).
 
@@ -147,9 +178,10 @@ def inner_step(S, P, t, q, omega, mix):
     arch = int(P[P_ARCH])
     armed = S[S_ARMED] > 0.5
     landed = S[S_LANDED] > 0.5
+    nr = int(P[P_NROT])
     # applied thrust over the interval: motor-lag model driven by what was sent
     tau = P[P_TAU_M]
-    for i in range(4):
+    for i in range(nr):
         u = S[S_U + i]
         s0 = S[S_SLAG + i]
         if tau > 0.0 and dt > 0.0:
@@ -160,15 +192,15 @@ def inner_step(S, P, t, q, omega, mix):
             S[S_SLAG + i] = u
             S[S_SAVG + i] = u
     bzx, bzy, bzz = quat_body_z(q[0], q[1], q[2], q[3])
-    for i in range(4):
+    for i in range(nr):
         sa = S[S_SAVG + i] * dt
         S[S_NACC + i] -= bzx * sa
-        S[S_NACC + 4 + i] -= bzy * sa
-        S[S_NACC + 8 + i] -= bzz * sa
+        S[S_NACC + MAX_ROTORS + i] -= bzy * sa
+        S[S_NACC + 2 * MAX_ROTORS + i] -= bzz * sa
     S[S_NACC_T] += dt
     if arch != ARCH_BASELINE:
         param = int(P[P_PARAM]) if arch == ARCH_HIERARCHICAL else PARAM_DIAGONAL
-        attitude_predictor(S, P, param, omega[0], omega[1], omega[2], S[S_SAVG:S_SAVG + 4], dt,
+        attitude_predictor(S, P, param, omega[0], omega[1], omega[2], S[S_SAVG:S_SAVG + MAX_ROTORS], dt,
                            _adapting(S, P) and not first)
     S[S_W_PREV] = omega[0]
     S[S_W_PREV + 1] = omega[1]
@@ -177,7 +209,7 @@ def inner_step(S, P, t, q, omega, mix):
         for i in range(3):
             S[S_XIW + i] = 0.0
             S[S_XIV + i] = 0.0
-        for i in range(4):
+        for i in range(nr):
             S[S_U + i] = 0.0
             S[S_CMD + i] = 0.0
         S[S_TC] = 0.0
@@ -198,22 +230,24 @@ def inner_step(S, P, t, q, omega, mix):
     # the allocator acts on λ̂ floored at P_ALLOC_LMIN: a rotor estimated lost
     # is still commanded, so it shows (and λ̂ learns) when it works again
     lo = P[P_ALLOC_LMIN]
-    for i in range(4):
+    for i in range(nr):
         S[S_LAM_ALLOC + i] = max(S[S_LAM_ATT + i], lo)
-        S[S_LAM_ALLOC + 4 + i] = max(S[S_LAM_POS + i], lo)
-    lam_att = S[S_LAM_ALLOC:S_LAM_ALLOC + 4]
-    lam_pos = S[S_LAM_ALLOC + 4:S_LAM_ALLOC + 8]
+        S[S_LAM_ALLOC + MAX_ROTORS + i] = max(S[S_LAM_POS + i], lo)
+    lam_att = S[S_LAM_ALLOC:S_LAM_ALLOC + MAX_ROTORS]
+    lam_pos = S[S_LAM_ALLOC + MAX_ROTORS:S_LAM_ALLOC + 2 * MAX_ROTORS]
     mode = 0
     if arch == ARCH_UNIFIED:
-        mode = 1
-        for i in range(4):
+        mode = 1 if nr == 4 else 3
+        for i in range(nr):
             S[S_LAM_HAT + i] = S[S_LAM_ATT + i]
+        if mode == 3:
+            release_rotors(S, P, Tc, t0, t1, t2, dt, lam_att)
     elif arch == ARCH_HIERARCHICAL:
         mode = 2
         sherman_morrison_setup(S, P, lam_att, lam_pos)
         for i in range(4):
             S[S_LAM_HAT + i] = 0.75 * S[S_LAM_ATT + i] + 0.25 * S[S_LAM_POS + i]
-    u = S[S_U:S_U + 4]
+    u = S[S_U:S_U + MAX_ROTORS]
     sat = allocate(S, P, mode, lam_att, Tc, t0, t1, t2, mix, u)
     if mode != 0 and sat:
         # Λ̂⁻¹ amplifies the demand on a weak rotor; when that demand is
@@ -222,12 +256,12 @@ def inner_step(S, P, t, q, omega, mix):
         # If the estimated delivered collective thrust falls below half of
         # T_c, allocate with the static mixer instead, as the baseline does.
         t_hat = 0.0
-        for i in range(4):
+        for i in range(nr):
             t_hat += lam_pos[i] * u[i]
         if t_hat < 0.5 * Tc:
             sat = allocate(S, P, 0, lam_att, Tc, t0, t1, t2, mix, u)
             S[S_ALLOC_STATIC] += 1.0
     S[S_SATURATED] = sat
-    for i in range(4):
+    for i in range(nr):
         S[S_CMD + i] = thrust_to_command(u[i], P[P_TMAX], P[P_THR_FAC])
     return sat

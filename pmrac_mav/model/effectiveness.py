@@ -44,26 +44,36 @@ def moment_map(vehicle: VehicleConfig) -> np.ndarray:
 
 
 def allocation_matrix(vehicle: VehicleConfig) -> np.ndarray:
-    """``B_4⁻¹`` (n×4) mapping ``[T_c, l, m, n]`` to rotor thrusts: ``pinv(B_a) ν``.
+    """``B_4⁺`` (n×4) mapping ``[T_c, l, m, n]`` to rotor thrusts: ``pinv(B_a) ν``.
 
     ``B_4 = [1ᵀ; W_M]`` is square and invertible for a quad, so the
     pseudo-inverse of the 6×4 ``B_a`` applied to ``[0, 0, T_c, τ]`` equals
-    ``B_4⁻¹ [T_c; τ]`` (DESIGN §2).
+    ``B_4⁻¹ [T_c; τ]`` (DESIGN §2).  With n > 4 rotors it is the
+    Moore–Penrose pseudo-inverse ``B_4ᵀ (B_4 B_4ᵀ)⁻¹`` (the least-norm
+    thrusts for ``ν``; the rows of ``B_a`` that are zero drop out).
     """
     W_M = moment_map(vehicle)
-    B4 = np.vstack([np.ones((1, W_M.shape[1])), W_M])
-    if abs(np.linalg.det(B4)) < 1e-12:
-        raise ValueError("rotor geometry gives a singular input map (cannot control all axes)")
-    return np.linalg.inv(B4)
+    n = W_M.shape[1]
+    B4 = np.vstack([np.ones((1, n)), W_M])
+    if n == 4:
+        if abs(np.linalg.det(B4)) < 1e-12:
+            raise ValueError("rotor geometry gives a singular input map (cannot control all axes)")
+        return np.linalg.inv(B4)
+    if np.linalg.svd(B4, compute_uv=False)[-1] < 1e-9 * np.abs(B4).max():
+        raise ValueError("rotor geometry gives an input map of rank < 4 (cannot control all axes)")
+    return np.linalg.pinv(B4)
 
 
 @dataclass(frozen=True)
 class MomentBasis:
-    """SVD of ``W_M`` with a deterministic basis (DESIGN §5.3).
+    """SVD of ``W_M`` with a deterministic basis (DESIGN §5.3; thesis (4)).
 
-    ``V_M`` is 4×4 orthogonal, its last column spans the null space of
-    ``W_M`` with positive sum; ``U_Mr`` is 3×3 orthogonal and ``D_M`` the
-    singular values, so ``W_M = U_Mr diag(D_M) V_Mrᵀ`` with ``V_Mr = V_M[:, :3]``.
+    ``V_M`` is n×n orthogonal; its columns 3..n-1 span the null space of
+    ``W_M`` (for a quad one column, with positive sum; for n > 4 the first
+    null column is the collective direction ``1/√n`` when it is in the null
+    space, the rest an orthonormal completion); ``U_Mr`` is 3×3 orthogonal
+    and ``D_M`` the singular values, so ``W_M = U_Mr diag(D_M) V_Mrᵀ`` with
+    ``V_Mr = V_M[:, :3]``.
     ``symmetric`` is true when ``W_M`` has orthogonal rows and ±½ right
     singular vectors (the symmetric quad-X), which is what the 4-parameter
     parametrisation needs; then ``B_Λ`` is the 4×4 matrix of (22).
@@ -81,7 +91,13 @@ class MomentBasis:
 
     @property
     def null(self) -> np.ndarray:
+        """The null column (quad) or the first null column (n > 4: the collective direction)."""
         return self.V_M[:, 3]
+
+    @property
+    def null_space(self) -> np.ndarray:
+        """All null columns, n×(n-3)."""
+        return self.V_M[:, 3:]
 
 
 def moment_basis(W_M: np.ndarray, tol: float = 1e-9) -> MomentBasis:
@@ -100,6 +116,8 @@ def moment_basis(W_M: np.ndarray, tol: float = 1e-9) -> MomentBasis:
     ``symmetric``.
     """
     W_M = np.asarray(W_M, dtype=float)
+    if W_M.shape[1] > 4:
+        return _moment_basis_overactuated(W_M, tol)
     gram = W_M @ W_M.T
     off = gram - np.diag(np.diag(gram))
     if np.all(np.abs(off) <= tol * np.max(np.abs(gram))):
@@ -129,6 +147,45 @@ def moment_basis(W_M: np.ndarray, tol: float = 1e-9) -> MomentBasis:
     return MomentBasis(U_Mr=U, D_M=D, V_M=V, symmetric=sym, B_Lambda=B_L)
 
 
+def _moment_basis_overactuated(W_M: np.ndarray, tol: float) -> MomentBasis:
+    """:func:`moment_basis` for n > 4 rotors: the same conventions, an (n-3)-dimensional null space.
+
+    Orthogonal rows (the regular PX4 hexa-X and octo-X): ``V_Mr`` = the
+    normalised roll, pitch and yaw rows, yaw column flipped as for the quad;
+    else a numerical SVD with the largest-magnitude entry of each ``U``
+    column positive.  The null space gets a deterministic orthonormal basis
+    whose first column is the collective direction ``1/√n`` projected on it.
+    """
+    n = W_M.shape[1]
+    gram = W_M @ W_M.T
+    off = gram - np.diag(np.diag(gram))
+    if np.all(np.abs(off) <= tol * np.max(np.abs(gram))):
+        D = np.sqrt(np.diag(gram))
+        V_r = (W_M / D[:, None]).T
+        U = np.eye(3)
+        V_r[:, 2] *= -1.0
+        U[2, 2] = -1.0
+    else:
+        U, D, Vt = np.linalg.svd(W_M)
+        V_r = Vt[:3].T.copy()
+        for j in range(3):
+            k = np.argmax(np.abs(U[:, j]))
+            if U[k, j] < 0:
+                U[:, j] *= -1.0
+                V_r[:, j] *= -1.0
+    # null space: project 1, then the unit vectors, off what is already spanned (Gram–Schmidt)
+    cols = [V_r[:, j] for j in range(3)]
+    for c in [np.ones(n)] + [np.eye(n)[i] for i in range(n)]:
+        if len(cols) == n:
+            break
+        v = c - sum((c @ b) * b for b in cols)
+        nv = np.linalg.norm(v)
+        if nv > 1e-6:
+            cols.append(v / nv)
+    V = np.column_stack(cols)
+    return MomentBasis(U_Mr=U, D_M=D, V_M=V, symmetric=False, B_Lambda=None)
+
+
 def _null_vector(W_M: np.ndarray) -> np.ndarray:
     _, _, Vt = np.linalg.svd(W_M)
     n = Vt[-1]
@@ -136,7 +193,8 @@ def _null_vector(W_M: np.ndarray) -> np.ndarray:
 
 
 def lambda_mm(V_M: np.ndarray, lam: np.ndarray) -> np.ndarray:
-    """``Λ_MM = V_Mrᵀ diag(λ) V_M`` (3×4), thesis 3.5."""
+    """``Λ_MM = V_Mrᵀ diag(λ) V_M`` (3×n), thesis 3.5: the reduced parametrisation (5), (8)
+    (``W_M Λ s = U_Mr diag(D_M) Λ_MM V_Mᵀ s`` for every s)."""
     return V_M[:, :3].T @ np.diag(lam) @ V_M
 
 
@@ -167,17 +225,18 @@ def _has_structure_21(V_M: np.ndarray, B_L: np.ndarray) -> bool:
 
 
 def entry_bounds(V_M: np.ndarray, lam_min: float, lam_max: float) -> tuple[np.ndarray, np.ndarray]:
-    """Exact box of each entry of ``Λ_MM`` (3×4) over ``λ_i ∈ [lam_min, lam_max]``.
+    """Exact box of each entry of ``Λ_MM`` (3×n) over ``λ_i ∈ [lam_min, lam_max]``.
 
     Each entry is ``Σ_i c_i λ_i`` with ``c_i = V[i,j] V[i,k]``, so its extremes
     over the box are ``Σ_i min/max(c_i lam_min, c_i lam_max)``; used to
     saturate the 12-parameter estimate (DESIGN §5.4).
     """
     V_r = V_M[:, :3]
-    lo = np.zeros((3, 4))
-    hi = np.zeros((3, 4))
+    n = V_M.shape[0]
+    lo = np.zeros((3, n))
+    hi = np.zeros((3, n))
     for j in range(3):
-        for k in range(4):
+        for k in range(n):
             c = V_r[:, j] * V_M[:, k]
             lo[j, k] = np.sum(np.minimum(c * lam_min, c * lam_max))
             hi[j, k] = np.sum(np.maximum(c * lam_min, c * lam_max))
@@ -185,7 +244,7 @@ def entry_bounds(V_M: np.ndarray, lam_min: float, lam_max: float) -> tuple[np.nd
 
 
 def full_to_diagonal(V_M: np.ndarray) -> np.ndarray:
-    """Map (4×12) from a 12-parameter ``Λ_MM`` estimate to a diagonal λ for the allocator.
+    """Map (n×3n) from a 3n-parameter ``Λ_MM`` estimate to a diagonal λ for the allocator.
 
     The hierarchical allocator needs ``Λ̂`` in the form ``D + r vᵀ`` (27),
     which only a diagonal attitude effectiveness gives.  For the symmetric
@@ -194,7 +253,8 @@ def full_to_diagonal(V_M: np.ndarray) -> np.ndarray:
     and ``λ_MM2..4`` from its last column (the torque per unit collective
     command), ``λ = B_Λ⁻¹ λ_MM``; the torque-from-torque cross entries, which
     only sustained torque commands excite, are not used.  For any other basis
-    it is the least-squares fit over all 12 entries.
+    it is the least-squares fit over all 3n entries (exact for a diagonal ``Λ``: every rotor
+    with a moment arm appears in ``V_Mr``).
     """
     n = V_M.shape[0]
     basis_sym = bool(np.allclose(np.abs(V_M), 0.5, atol=1e-9))
@@ -208,7 +268,7 @@ def full_to_diagonal(V_M: np.ndarray) -> np.ndarray:
             pick[2, 4 * 1 + 3] = 1.0                # λ_MM3 = Λ_MM[1, 3]
             pick[3, 4 * 0 + 3] = 1.0                # λ_MM4 = Λ_MM[0, 3]
             return np.linalg.inv(B_L) @ pick
-    A = np.zeros((12, n))
+    A = np.zeros((3 * n, n))
     for i in range(n):
         e = np.zeros(n)
         e[i] = 1.0

@@ -33,23 +33,36 @@ def _cols(prefix, names):
 NED = ("n", "e", "d")
 FRD = ("x", "y", "z")
 ROTORS = ("1", "2", "3", "4")
-LOG_COLUMNS: tuple[tuple[str, str], ...] = tuple(
-    [("t_s", "time (s)")]
-    + [(c, "true position NED (m)") for c in _cols("pos", NED)]
-    + [(c, "reference position NED (m)") for c in _cols("ref", NED)]
-    + [(c, "true velocity NED (m/s)") for c in _cols("vel", NED)]
-    + [(c, "true attitude, roll/pitch/yaw (rad, ZYX Euler)") for c in ("roll", "pitch", "yaw")]
-    + [(c, "rotor thrust sent by the controller (N)") for c in _cols("thrust_cmd", ROTORS)]
-    + [(c, "rotor thrust actually produced, lambda x motor (N)") for c in _cols("thrust_act", ROTORS)]
-    + [(c, "true rotor efficiency lambda") for c in _cols("lambda_true", ROTORS)]
-    + [(c, "estimated effectiveness diag(Lambda_hat) (1 for baseline)") for c in _cols("lambda_hat", ROTORS)]
-    + [(c, "position disturbance estimate theta_d,pos NED (N)") for c in _cols("theta_d_pos", NED)]
-    + [(c, "attitude disturbance estimate theta_d,att FRD (N m)") for c in _cols("theta_d_att", FRD)]
-    + [(c, "position predictor error v - v_hat (m/s)") for c in _cols("e_pos", NED)]
-    + [(c, "attitude predictor error w - w_hat (rad/s)") for c in _cols("e_att", FRD)]
-    + [(c, "wind velocity NED (m/s)") for c in _cols("wind", NED)]
-    + [("saturated", "1 if a rotor was on a limit at the last inner tick")]
-)
+"""Rotor names of a quad's log; a vehicle with n rotors has ``rotor_names(n)``."""
+
+
+def rotor_names(n: int) -> tuple[str, ...]:
+    return tuple(str(i) for i in range(1, n + 1))
+
+
+def log_columns(n_rotors: int = 4) -> tuple[tuple[str, str], ...]:
+    """The log's columns for a vehicle with ``n_rotors`` rotors (one per-rotor column each)."""
+    rotors = rotor_names(n_rotors)
+    return tuple(
+        [("t_s", "time (s)")]
+        + [(c, "true position NED (m)") for c in _cols("pos", NED)]
+        + [(c, "reference position NED (m)") for c in _cols("ref", NED)]
+        + [(c, "true velocity NED (m/s)") for c in _cols("vel", NED)]
+        + [(c, "true attitude, roll/pitch/yaw (rad, ZYX Euler)") for c in ("roll", "pitch", "yaw")]
+        + [(c, "rotor thrust sent by the controller (N)") for c in _cols("thrust_cmd", rotors)]
+        + [(c, "rotor thrust actually produced, lambda x motor (N)") for c in _cols("thrust_act", rotors)]
+        + [(c, "true rotor efficiency lambda") for c in _cols("lambda_true", rotors)]
+        + [(c, "estimated effectiveness diag(Lambda_hat) (1 for baseline)") for c in _cols("lambda_hat", rotors)]
+        + [(c, "position disturbance estimate theta_d,pos NED (N)") for c in _cols("theta_d_pos", NED)]
+        + [(c, "attitude disturbance estimate theta_d,att FRD (N m)") for c in _cols("theta_d_att", FRD)]
+        + [(c, "position predictor error v - v_hat (m/s)") for c in _cols("e_pos", NED)]
+        + [(c, "attitude predictor error w - w_hat (rad/s)") for c in _cols("e_att", FRD)]
+        + [(c, "wind velocity NED (m/s)") for c in _cols("wind", NED)]
+        + [("saturated", "1 if a rotor was on a limit at the last inner tick")]
+    )
+
+
+LOG_COLUMNS: tuple[tuple[str, str], ...] = log_columns(4)
 COLUMN_NAMES = tuple(c for c, _ in LOG_COLUMNS)
 IDX = {c: i for i, c in enumerate(COLUMN_NAMES)}
 COLUMN_ALIASES: dict[str, str] = {
@@ -85,25 +98,31 @@ C_SATURATED = IDX["saturated"]
 
 @kernel
 def log_row(r, t, x, lam, S, ref_pos, wind_ned):
-    """Fill one log row (layout :data:`LOG_COLUMNS`) from the plant state ``x`` and controller ``S``."""
+    """Fill one log row (layout :func:`log_columns` of ``len(lam)`` rotors) from the plant state ``x``
+    and controller ``S``."""
+    nr = lam.shape[0]
+    c_act = C_THRUST_CMD + nr
+    c_true = C_THRUST_CMD + 2 * nr
+    c_hat = C_THRUST_CMD + 3 * nr
+    sh = 4 * nr - 16
     r[C_T] = t
     for j in range(3):
         r[C_POS + j] = x[X_POS + j]
         r[C_REF + j] = ref_pos[j]
         r[C_VEL + j] = x[X_VEL + j]
     r[C_EULER], r[C_EULER + 1], r[C_EULER + 2] = quat_to_euler(x[X_Q], x[X_Q + 1], x[X_Q + 2], x[X_Q + 3])
-    for i in range(4):
+    for i in range(nr):
         r[C_THRUST_CMD + i] = S[L.S_U + i]
-        r[C_THRUST_ACT + i] = lam[i] * x[X_MOTOR + i]
-        r[C_LAMBDA_TRUE + i] = lam[i]
-        r[C_LAMBDA_HAT + i] = S[L.S_LAM_HAT + i]
+        r[c_act + i] = lam[i] * x[X_MOTOR + i]
+        r[c_true + i] = lam[i]
+        r[c_hat + i] = S[L.S_LAM_HAT + i]
     for j in range(3):
-        r[C_THETA_D_POS + j] = S[L.S_TH_D_POS + j]
-        r[C_THETA_D_ATT + j] = S[L.S_TH_D_ATT + j]
-        r[C_E_POS + j] = S[L.S_E_POS + j]
-        r[C_E_ATT + j] = S[L.S_E_ATT + j]
-        r[C_WIND + j] = wind_ned[j]
-    r[C_SATURATED] = S[L.S_SATURATED]
+        r[C_THETA_D_POS + sh + j] = S[L.S_TH_D_POS + j]
+        r[C_THETA_D_ATT + sh + j] = S[L.S_TH_D_ATT + j]
+        r[C_E_POS + sh + j] = S[L.S_E_POS + j]
+        r[C_E_ATT + sh + j] = S[L.S_E_ATT + j]
+        r[C_WIND + sh + j] = wind_ned[j]
+    r[C_SATURATED + sh] = S[L.S_SATURATED]
 
 
 class FlightLog:
@@ -116,8 +135,15 @@ class FlightLog:
         self._idx = {c: i for i, c in enumerate(self.columns)}
 
     @classmethod
-    def allocate(cls, n_rows: int, meta: dict | None = None) -> "FlightLog":
-        return cls(np.full((n_rows, len(COLUMN_NAMES)), np.nan), meta)
+    def allocate(cls, n_rows: int, meta: dict | None = None, n_rotors: int = 4) -> "FlightLog":
+        cols = COLUMN_NAMES if n_rotors == 4 else tuple(c for c, _ in log_columns(n_rotors))
+        return cls(np.full((n_rows, len(cols)), np.nan), meta, cols)
+
+    @property
+    def rotors(self) -> tuple[str, ...]:
+        """Rotor names of the per-rotor columns ("1".."n"; a quad's log without them: "1".."4")."""
+        names = tuple(c[len("thrust_cmd_"):] for c in self.columns if c.startswith("thrust_cmd_"))
+        return names or ROTORS
 
     def __len__(self) -> int:
         return self.data.shape[0]

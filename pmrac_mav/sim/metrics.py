@@ -44,16 +44,17 @@ def flight_metrics(log, first_event_s: float | None, last_event_s: float | None,
         out["post_event_peak_m"] = None
     t_ref = last_event_s if last_event_s is not None else 0.0
     out["settle_s"] = settle_time(t, norm, t_ref, SETTLE_BAND_M)
-    out["lambda_true_final"] = log.cols("lambda_true", ("1", "2", "3", "4"))[-1].tolist()
-    out["lambda_hat_final"] = (log.cols("lambda_hat", ("1", "2", "3", "4"))[-1].tolist()
+    rotors = getattr(log, "rotors", ROTORS)
+    out["lambda_true_final"] = log.cols("lambda_true", rotors)[-1].tolist()
+    out["lambda_hat_final"] = (log.cols("lambda_hat", rotors)[-1].tolist()
                                if adaptive else None)
     out["theta_d_pos_hat_final_n"] = log.cols("theta_d_pos")[-1].tolist() if adaptive else None
     # 10 s means: a single final sample of a noisy estimate says little
     m10 = t >= t[-1] - MEAN_WINDOW_S
-    lam_true = log.cols("lambda_true", ROTORS)
+    lam_true = log.cols("lambda_true", rotors)
     out["lambda_true_mean10"] = lam_true[m10].mean(axis=0).tolist()
     if adaptive:
-        lam_hat = log.cols("lambda_hat", ROTORS)[m10].mean(axis=0)
+        lam_hat = log.cols("lambda_hat", rotors)[m10].mean(axis=0)
         coll = float(lam_hat.mean())
         out["lambda_hat_mean10"] = lam_hat.tolist()
         out["collective_hat_mean10"] = coll
@@ -66,7 +67,7 @@ def flight_metrics(log, first_event_s: float | None, last_event_s: float | None,
     if adaptive and last_event_s is not None:
         m = t >= last_event_s + LAMBDA_SETTLE_WINDOW_S
         if np.any(m):
-            err_l = np.abs(log.cols("lambda_hat", ROTORS) - log.cols("lambda_true", ROTORS))[m]
+            err_l = np.abs(log.cols("lambda_hat", rotors) - log.cols("lambda_true", rotors))[m]
             out["lambda_err_max_after_5s"] = err_l.max(axis=0).tolist()
     return out
 

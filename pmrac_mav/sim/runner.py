@@ -149,7 +149,7 @@ def closed_loop(k, k_end, n_ticks, n_inner, outer_every, dt_phys, pl, wd, sn, ct
     code in ``out[1]``).  ``counters`` (airborne only) = [inner ticks with a rotor on a
     limit, inner ticks, ticks with a rotor at 0 N, ticks with a rotor at T_max, outer
     ticks whose force was tilt/thrust-limited, outer ticks]; ``u_acc`` = per-rotor sum
-    and sum of squares of the sent thrust over the airborne inner ticks (8 values).
+    and sum of squares of the sent thrust over the airborne inner ticks (MAX_ROTORS values each).
     """
     x, prm, work, lam, force_ext, torque_ext = pl.x, pl.prm, pl.work, pl.lam, pl.force_ext, pl.torque_ext
     wind_noise, wind_idx, wind_ned = wd.noise, wd.idx, wd.wind_ned
@@ -157,6 +157,7 @@ def closed_loop(k, k_end, n_ticks, n_inner, outer_every, dt_phys, pl, wd, sn, ct
     S, P, mix, q, w, pos, vel, ref = ct.S, ct.P, ct.mix, ct.q, ct.w, ct.pos, ct.vel, ct.ref
     log, log_i, counters, u_acc, out = run.log, run.log_i, run.counters, run.u_acc, run.out
     dt_inner = n_inner * dt_phys
+    nr = int(P[L.P_NROT])
     while k < k_end:
         if s_enabled and s_noise.shape[0] - s_idx[0] < SAMPLES_PER_CALL:
             out[0] = k
@@ -196,10 +197,10 @@ def closed_loop(k, k_end, n_ticks, n_inner, outer_every, dt_phys, pl, wd, sn, ct
                 counters[0] += 1
             lo = 0
             hi = 0
-            for j in range(4):
+            for j in range(nr):
                 uj = S[L.S_U + j]
                 u_acc[j] += uj
-                u_acc[4 + j] += uj * uj
+                u_acc[L.MAX_ROTORS + j] += uj * uj
                 if uj <= 0.0:
                     lo = 1
                 elif uj >= P[L.P_TMAX]:
@@ -207,7 +208,7 @@ def closed_loop(k, k_end, n_ticks, n_inner, outer_every, dt_phys, pl, wd, sn, ct
             counters[2] += lo
             counters[3] += hi
         if k < n_ticks:
-            advance(x, S[L.S_U:L.S_U + 4], lam, pl.lam_target, pl.lam_rate, wd.state, wd.prm, wind_noise,
+            advance(x, S[L.S_U:L.S_U + nr], lam, pl.lam_target, pl.lam_rate, wd.state, wd.prm, wind_noise,
                     wind_idx[0], wind_ned, force_ext, torque_ext, prm, work, k * n_inner, dt_phys, n_inner,
                     sn.hist_t, sn.hist_x, sn.hist_head, pl.accel3)
             wind_idx[0] += n_inner
@@ -239,7 +240,7 @@ def simulate(scenario: ScenarioConfig, architecture: str = "baseline",
     ctrl = Controller(vehicle, controller_config, architecture)
     if not ini.on_ground:
         # an airborne start: the controller takes over a vehicle already in hover
-        hover = np.full(4, hover_thrust_n(vehicle))
+        hover = np.full(vehicle.n_rotors, hover_thrust_n(vehicle))
         plant.reset(ini.position_ned_m, yaw0, vel_ned_m_s=ini.velocity_ned_m_s, motor_thrust_n=hover)
         ctrl.start_in_hover(hover)
     traj_kind, traj_prm = scenario.trajectory_params()
@@ -253,14 +254,14 @@ def simulate(scenario: ScenarioConfig, architecture: str = "baseline",
         "scenario": scenario.name, "controller": architecture, "seed": scenario.seed,
         "vehicle": vehicle.name, "physics_rate_hz": scenario.physics_rate_hz,
         "inner_hz": 1.0 / dt_inner, "outer_hz": 1.0 / (dt_inner * outer_every),
-    })
+    }, n_rotors=vehicle.n_rotors)
     crash = scenario.crash
     sens, wind = plant.sensors, plant.wind
     meas = (np.zeros(MEAS_SIZE), np.zeros(3), np.zeros(MEAS_SIZE))
-    ctrl_bufs = (np.zeros((4, 4)), np.zeros(4), np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(REF_SIZE))
+    ctrl_bufs = (np.zeros((4, L.MAX_ROTORS)), np.zeros(4), np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(REF_SIZE))
     run = RunArrays(traj_kind, traj_prm, math.radians(crash.max_tilt_deg), crash.max_pos_err_m,
                     crash.max_touchdown_speed_m_s, log.data, np.zeros(1, dtype=np.int64),
-                    np.zeros(6, dtype=np.int64), np.zeros(8), np.zeros(2, dtype=np.int64))
+                    np.zeros(6, dtype=np.int64), np.zeros(2 * L.MAX_ROTORS), np.zeros(2, dtype=np.int64))
     log_i, counters, u_acc, out = run.log_i, run.counters, run.u_acc, run.out
     event_ticks = [_event_tick(e.t_s, dt_inner) for e in timeline.events]
     t0 = time.perf_counter()
@@ -305,8 +306,9 @@ def simulate(scenario: ScenarioConfig, architecture: str = "baseline",
     metrics["sat_high_frac"] = float(counters[3] / n_air) if n_air else 0.0
     metrics["tilt_limited_frac"] = float(counters[4] / counters[5]) if counters[5] else 0.0
     if n_air > 1:
-        mean_u = u_acc[:4] / n_air
-        var_u = np.maximum(u_acc[4:] / n_air - mean_u ** 2, 0.0) * n_air / (n_air - 1)
+        nr = vehicle.n_rotors
+        mean_u = u_acc[:nr] / n_air
+        var_u = np.maximum(u_acc[L.MAX_ROTORS:L.MAX_ROTORS + nr] / n_air - mean_u ** 2, 0.0) * n_air / (n_air - 1)
         metrics["thrust_cmd_std_n"] = float(np.mean(np.sqrt(var_u)))
     else:
         metrics["thrust_cmd_std_n"] = None
