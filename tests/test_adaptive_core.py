@@ -111,7 +111,7 @@ def test_structure_27_and_setup(vehicle):
         np.testing.assert_allclose(S[L.S_SMV:L.S_SMV + 4], v, atol=1e-12)
         # and the allocation inverts it: Λ̂ u = B_4⁻¹ ν for an unsaturated request
         u = np.zeros(4)
-        mix = np.zeros((4, 4))
+        mix = np.zeros((4, L.MAX_ROTORS))
         nu = np.array([4.0, 0.02, -0.01, 0.002])  # small enough to stay unsaturated
         allocate(S, ctrl.P, 2, lam_a, *nu, mix, u)
         Binv = eff.allocation_matrix(vehicle)
@@ -133,7 +133,7 @@ def test_sherman_morrison_guard_falls_back_and_counts(vehicle):
 def test_unified_inverse_drops_lost_rotor(vehicle):
     ctrl = Controller(vehicle, architecture="unified")
     u = np.zeros(4)
-    mix = np.zeros((4, 4))
+    mix = np.zeros((4, L.MAX_ROTORS))
     lam = np.array([1.0, 1.0, 0.01, 1.0])  # below the (19) threshold
     allocate(ctrl.S, ctrl.P, 1, lam, 8.0, 0.0, 0.0, 0.0, mix, u)
     assert u[2] == 0.0
@@ -161,7 +161,8 @@ def test_predictor_error_decays_like_minus_k_e(vehicle, k_dt):
     S[L.S_V_PREV:L.S_V_PREV + 3] = 0.0
     S[L.S_V_HAT:L.S_V_HAT + 3] = [0.5, 0.4, -0.3]
     # N = avg((-R e3) sᵀ) at level attitude
-    S[L.S_N_PREV:L.S_N_PREV + 12] = (np.outer([0.0, 0.0, -1.0], s)).ravel()
+    R = L.MAX_ROTORS  # 3×n, row stride MAX_ROTORS
+    S[L.S_N_PREV:L.S_N_PREV + 3 * R].reshape(3, R)[:, :4] = np.outer([0.0, 0.0, -1.0], s)
     e_att0 = -S[L.S_W_HAT:L.S_W_HAT + 3].copy()
     e_pos0 = -S[L.S_V_HAT:L.S_V_HAT + 3].copy()
     for n in range(1, 30):
@@ -178,7 +179,7 @@ def _drive(ctrl, inner, outer, n=400):
     ctrl.set_reference([0.3, -0.2, -2.0], [0.1, 0.0, 0.0], [0.0, 0.1, 0.0], 0.2)
     t = 0.0
     q = np.array([1.0, 0.0, 0.0, 0.0])
-    mix = np.zeros((4, 4))
+    mix = np.zeros((4, L.MAX_ROTORS))
     for k in range(n):
         t += 0.002
         w = rng.normal(scale=0.3, size=3)

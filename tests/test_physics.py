@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 
+from pmrac_mav.core.layout import MAX_ROTORS
 from sitl.dynamics import (
     CRASH_REASONS, G, PL_DFV, PL_DTW, PL_GROUND_Z, PL_J, PL_JINV, PL_MASS, PL_TAU_M, PL_TMAX, PL_WM,
     PARAM_SIZE, STATE_SIZE, W_IMPACT, X_MOTOR, X_OMEGA, X_POS, X_Q, X_VEL, crash_check, make_state,
@@ -38,7 +39,9 @@ def test_moment_map_known_answer(vehicle):
     np.testing.assert_allclose(moment_map(vehicle), expected, atol=1e-15)
     prm = plant_params(vehicle, ground_z_m=-3.0)
     assert prm.shape == (PARAM_SIZE,) and prm.dtype == np.float64
-    np.testing.assert_allclose(prm[PL_WM:PL_WM + 12].reshape(3, 4), expected, atol=1e-15)
+    R = MAX_ROTORS  # W_M is stored 3×n with row stride MAX_ROTORS
+    np.testing.assert_allclose(prm[PL_WM:PL_WM + 3 * R].reshape(3, R)[:, :4], expected, atol=1e-15)
+    assert np.all(prm[PL_WM:PL_WM + 3 * R].reshape(3, R)[:, 4:] == 0.0)
     assert prm[PL_MASS] == 1.0 and prm[PL_TMAX] == 5.0 and prm[PL_TAU_M] == 0.05
     assert prm[PL_GROUND_Z] == -3.0
     J = prm[PL_J:PL_J + 9].reshape(3, 3)
