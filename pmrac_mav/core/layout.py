@@ -98,6 +98,11 @@ P_D_LEAK_D = _p("d_leak_d", 1)         # 1/s, leakage of θ̂_d,pos,D towards 0
 P_RELEASE_S = _p("release_s", 1)       # s, λ̂ below the allocation floor this long releases the rotor (0 = never)
 P_SPARSE_EPS = _p("sparse_eps", 1)     # ε of the deviation-weighted λ̂ gains (n > 4; 0 = plain gradient)
 P_SPARSE_LEAK = _p("sparse_leak", 1)   # 1/s, re-weighted leakage of λ̂ towards 1 (n > 4)
+P_KPRED_POS_Q = _p("kpred_pos_q", 1)   # 1/s, K_pred of the quiet horizontal disturbance estimator
+P_G_D_POS_Q = _p("g_d_pos_q", 1)       # its Γ_d (N, E)
+P_FAST_E = _p("fast_e", 1)             # m/s, |e_pos,NE| above which f_c takes the fast estimate (0: always)
+P_FAST_HOLD = _p("fast_hold", 1)       # s, the fast estimate stays in f_c this long after the last trigger
+P_FAST_OFF_TAU = _p("fast_off_tau", 1) # s, time constant of the hand-back to the quiet estimate
 P_SIZE = _p.size
 
 ARCH_BASELINE, ARCH_UNIFIED, ARCH_HIERARCHICAL = 0, 1, 2
@@ -158,6 +163,10 @@ S_PROBE = _s("probe", R)               # N, command of a released rotor (0: not 
 S_FIX = _s("fix", R)                   # N, allocation: command of a rotor fixed (released or at a limit), -1 free
 S_SCR = _s("scr", R)                   # per-rotor scratch of the adaptive laws
 S_GI = _s("gi", 32)                    # allocation scratch: B_4 W² B_4ᵀ and its inverse (4×4 each)
+S_V_HAT_Q = _s("v_hat_q", 2)           # m/s, quiet predictor of the horizontal velocity (N, E)
+S_TH_D_POS_Q = _s("th_d_pos_q", 2)     # N, quiet horizontal disturbance estimate (N, E)
+S_FAST_T = _s("fast_t", 1)             # s, time left with the fast estimate in f_c
+S_FAST_W = _s("fast_w", 1)             # weight of the fast estimate in f_c (1 fast, 0 quiet)
 S_SIZE = _s.size
 
 # ----------------------------------------------------------------- reference
