@@ -304,8 +304,9 @@ def plot_flight(log, out_dir, event_times=None, prefix: str | None = None, *, th
     axes[-1].set_xlabel("time (s)")
     files.append(_save(fig, out / f"{name}_position.png"))
 
-    fig, axes = plt.subplots(4, 1, figsize=(8, 7.5), sharex=True)
-    for i, (ax, r) in enumerate(zip(axes, ROTORS)):
+    rotors = _rotors(log)
+    fig, axes = plt.subplots(len(rotors), 1, figsize=(8, 1.9 * len(rotors)), sharex=True)
+    for i, (ax, r) in enumerate(zip(axes, rotors)):
         _line(ax, t, _col(log, f"thrust_cmd_{r}"), label="sent", color=st["color"], ls="-", lw=0.9)
         _line(ax, t, _col(log, f"thrust_act_{r}"), label="produced (λ × motor)", color="tab:green",
               ls="-.", lw=1.0)
@@ -318,7 +319,7 @@ def plot_flight(log, out_dir, event_times=None, prefix: str | None = None, *, th
     axes[-1].set_xlabel("time (s)")
     files.append(_save(fig, out / f"{name}_thrust.png"))
 
-    if arch not in (None, "baseline") and any(f"lambda_hat_{r}" in log.columns for r in ROTORS):
+    if arch not in (None, "baseline") and any(f"lambda_hat_{r}" in log.columns for r in rotors):
         files.append(_lambda_figure(plt, {arch: log}, out / f"{name}_lambda.png", marks, name))
         if disturbance is None:
             disturbance = disturbance_truth(log)
@@ -327,10 +328,17 @@ def plot_flight(log, out_dir, event_times=None, prefix: str | None = None, *, th
     return files
 
 
+def _rotors(log) -> tuple:
+    """The log's rotor names ("1".."n"); a log without per-rotor columns: a quad's."""
+    return getattr(log, "rotors", ROTORS)
+
+
 def _lambda_figure(plt, logs: dict, path: Path, marks, title) -> Path:
-    fig, axes = plt.subplots(2, 2, figsize=(9, 6), sharex=True)
     first = next(iter(logs.values()))
-    for k, (ax, r) in enumerate(zip(axes.ravel(), ROTORS)):
+    rotors = _rotors(first)
+    rows = (len(rotors) + 1) // 2
+    fig, axes = plt.subplots(rows, 2, figsize=(9, 3 * rows), sharex=True)
+    for k, (ax, r) in enumerate(zip(axes.ravel(), rotors)):
         _line(ax, first.t, _col(first, f"lambda_true_{r}"), label="true λ", **TRUTH)
         for arch, log in logs.items():
             _line(ax, log.t, _col(log, f"lambda_hat_{r}"), label=f"λ̂ {arch}", **_style(arch))
@@ -363,8 +371,9 @@ def _theta_figure(plt, logs: dict, path: Path, marks, title, disturbance=None) -
 
 
 def _thrust_compare_figure(plt, logs: dict, path: Path, marks, title, thrust_max_n) -> Path:
-    fig, axes = plt.subplots(4, 1, figsize=(8, 7.5), sharex=True)
-    for i, (ax, r) in enumerate(zip(axes, ROTORS)):
+    rotors = _rotors(next(iter(logs.values())))
+    fig, axes = plt.subplots(len(rotors), 1, figsize=(8, 1.9 * len(rotors)), sharex=True)
+    for i, (ax, r) in enumerate(zip(axes, rotors)):
         for arch, log in logs.items():
             _line(ax, log.t, _moving_mean(log.t, _col(log, f"thrust_cmd_{r}"), SMOOTH_S),
                   label=f"{arch} (sent)", **_style(arch))
