@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from ..core import layout as L
+from ..core.collective import collective_pattern
 from ..core.mathk import quat_to_euler
 from ..jit import kernel
 from sitl.dynamics import X_MOTOR, X_POS, X_Q, X_VEL
@@ -59,6 +60,10 @@ def log_columns(n_rotors: int = 4) -> tuple[tuple[str, str], ...]:
         + [(c, "attitude predictor error w - w_hat (rad/s)") for c in _cols("e_att", FRD)]
         + [(c, "wind velocity NED (m/s)") for c in _cols("wind", NED)]
         + [("saturated", "1 if a rotor was on a limit at the last inner tick")]
+        + [("collective_hat", "collective thrust effectiveness, mean of diag(Lambda_hat): mass-ambiguous in hover "
+                              "(1 for baseline)")]
+        + [(c, "per-rotor pattern diag(Lambda_hat) / collective_hat (observable from the torques)")
+           for c in _cols("pattern_hat", rotors)]
     )
 
 
@@ -94,6 +99,7 @@ C_E_POS = IDX["e_pos_n"]
 C_E_ATT = IDX["e_att_x"]
 C_WIND = IDX["wind_n"]
 C_SATURATED = IDX["saturated"]
+C_COLLECTIVE = IDX["collective_hat"]
 
 
 @kernel
@@ -123,6 +129,9 @@ def log_row(r, t, x, lam, S, ref_pos, wind_ned):
         r[C_E_ATT + sh + j] = S[L.S_E_ATT + j]
         r[C_WIND + sh + j] = wind_ned[j]
     r[C_SATURATED + sh] = S[L.S_SATURATED]
+    # collective + pattern (core.collective), the pattern written in place, after the collective
+    c_coll = C_COLLECTIVE + sh
+    r[c_coll] = collective_pattern(S[L.S_LAM_HAT:L.S_LAM_HAT + nr], nr, r[c_coll + 1:c_coll + 1 + nr])
 
 
 class FlightLog:
@@ -202,14 +211,15 @@ class FlightLog:
             from pyulog import ULog
         except ImportError:
             raise ValueError("reading ULog needs pyulog (pip install pyulog)") from None
-        from ..logs.ulog import FLIGHT_TOPICS
+        from ..logs.ulog import flight_topics
 
         try:
             ul = ULog(str(path))
         except Exception as exc:  # pyulog raises bare exceptions on corrupt files
             raise ValueError(f"not a readable ULog file ({exc})") from None
         data = {d.name: d.data for d in ul.data_list if d.multi_id == 0}
-        spec = dict(FLIGHT_TOPICS)
+        n_rot = sum(1 for k in data.get("pmrac_thrust", {}) if k.startswith("cmd[")) or len(ROTORS)
+        spec = dict(flight_topics(rotor_names(n_rot)))
         first = next((n for n in spec if n in data), None)
         if first is None:
             raise ValueError("no pmrac-mav topics in this ULog file")
