@@ -16,7 +16,8 @@ Equations (DESIGN §3)::
 
     p_dot   = v
     m v_dot = m g e3 - R D_fv Rᵀ (v - w_wind) + f_prop + f_ext
-    J w_dot = -w × J w - D_tw w + tau_prop + tau_ext
+    J w_dot = -w × (J w + h_r) - D_tw w + tau_prop + tau_ext
+    h_r     = Σ_i -s_i J_r Omega_i e3,  Omega_i = Omega_max sqrt(T_act,i / T_max)  (rotor gyroscopic term)
     q_dot   = ½ q ⊗ (0, w)
     f_prop  = -(Σ T_act,i) R e3,   tau_prop = W_M T_act,   T_act,i = lam_i T_m,i
     T_m_dot = (clip(T_cmd, 0, T_max) - T_m) / tau_m
@@ -49,7 +50,7 @@ import numpy as np
 
 from pmrac_mav.core.constants import G
 from pmrac_mav.core.layout import MAX_ROTORS
-from pmrac_mav.core.mathk import cross3, mat3T_vec, mat3_vec, mat3n_vec, quat_to_rotation
+from pmrac_mav.core.mathk import cross3, mat3T_vec, mat3_vec, quat_to_rotation
 from pmrac_mav.jit import kernel
 
 # --- state layout --------------------------------------------------------------
@@ -73,7 +74,9 @@ PL_TMAX = PL_WM + 3 * MAX_ROTORS  # N, per-rotor max thrust
 PL_TAU_M = PL_TMAX + 1  # s, motor time constant
 PL_GROUND_Z = PL_TAU_M + 1  # m, NED z of the ground plane
 PL_NROT = PL_GROUND_Z + 1  # number of rotors n
-PARAM_SIZE = PL_NROT + 1
+PL_HROT = PL_NROT + 1  # MAX_ROTORS, rotor angular momentum about body z per sqrt(N) of applied thrust, signed:
+#                        -s_i J_r Omega_max / sqrt(T_max) (the rotor turns against the yaw reaction on the body)
+PARAM_SIZE = PL_HROT + MAX_ROTORS
 
 # --- work (scratch) layout ------------------------------------------------------
 W_K1 = 0  # 13, RK4 stage derivatives
@@ -87,8 +90,7 @@ W_IMPACT = W_TM_END + MAX_ROTORS  # downward speed (m/s) removed by the ground c
 W_IMPACT_MAX = W_IMPACT + 1  # running max of W_IMPACT, maintained and reset by the caller (Plant)
 W_RESTING = W_IMPACT_MAX + 1  # 1.0 if the vehicle rests on the ground after the last step
 W_X0 = W_RESTING + 1  # 7, start-of-step horizontal position (2) and quaternion (4), spare (1)
-W_TACT = W_X0 + 7  # MAX_ROTORS, applied rotor thrusts of the current derivative (scratch)
-WORK_SIZE = W_TACT + MAX_ROTORS
+WORK_SIZE = W_X0 + 7
 
 CRASH_OK = 0
 CRASH_TOUCHDOWN = 1
@@ -139,6 +141,7 @@ def plant_params(vehicle, ground_z_m: float = 0.0) -> np.ndarray:
     prm[PL_TMAX] = vehicle.thrust_max_n
     prm[PL_TAU_M] = vehicle.motor_tau_s
     prm[PL_GROUND_Z] = ground_z_m
+    prm[PL_HROT:PL_HROT + n] = -vehicle.spins * vehicle.rotor_momentum_coeff
     return prm
 
 
@@ -191,13 +194,11 @@ def _deriv(s, so, tm, to, lam, wind, fext, text, prm, out, oo):
     inv = 1.0 / math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
     R = quat_to_rotation(qw * inv, qx * inv, qy * inv, qz * inv)
 
-    # applied thrust T_act,i = lam_i T_m,i (into the work scratch: out is the work array)
+    # applied thrust T_act,i = lam_i T_m,i (recomputed in each sum below: no scratch)
     nr = int(prm[PL_NROT])
-    tact = out[W_TACT:W_TACT + MAX_ROTORS]
     tsum = 0.0
     for i in range(nr):
-        tact[i] = lam[i] * tm[to + i]
-        tsum += tact[i]
+        tsum += lam[i] * tm[to + i]
 
     # drag on the air-relative velocity, in the body frame: D_fv Rᵀ (v - w)
     ub, vb, wb = mat3T_vec(R, 0, vx - wind[0], vy - wind[1], vz - wind[2])
@@ -222,10 +223,20 @@ def _deriv(s, so, tm, to, lam, wind, fext, text, prm, out, oo):
     out[oo + 8] = 0.5 * (qw * q - qx * r + qz * p)
     out[oo + 9] = 0.5 * (qw * r + qx * q - qy * p)
 
-    # J w_dot = -w × J w - D_tw w + W_M T_act + tau_ext
+    # J w_dot = -w × (J w + h_r) - D_tw w + W_M T_act + tau_ext; h_r = rotor momentum along body z
     jx, jy, jz = mat3_vec(prm, PL_J, p, q, r)
+    hz = 0.0
+    tx = 0.0
+    ty = 0.0
+    tz = 0.0
+    for i in range(nr):
+        ti = lam[i] * tm[to + i]
+        hz += prm[PL_HROT + i] * math.sqrt(max(ti, 0.0))
+        tx += prm[PL_WM + i] * ti
+        ty += prm[PL_WM + MAX_ROTORS + i] * ti
+        tz += prm[PL_WM + 2 * MAX_ROTORS + i] * ti
+    jz += hz
     gx, gy, gz = cross3(p, q, r, jx, jy, jz)
-    tx, ty, tz = mat3n_vec(prm, PL_WM, MAX_ROTORS, nr, tact)
     dx, dy, dz = mat3_vec(prm, PL_DTW, p, q, r)
     wx, wy, wz = mat3_vec(prm, PL_JINV, tx - gx - dx + text[0], ty - gy - dy + text[1], tz - gz - dz + text[2])
     out[oo + 10] = wx
