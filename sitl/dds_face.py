@@ -43,15 +43,13 @@ from __future__ import annotations
 import collections
 import math
 import os
-import select
 import threading
 import time
 
 from pmrac_mav.link.dds.participant import Participant
-from pmrac_mav.link.transport import PX4_MODE_OFFBOARD, mavlink, px4_mode
+from pmrac_mav.link.transport import mavlink, px4_mode
 
-from .clock import LockstepClock, RealTimeClock
-from .core import SitlOptions, VehicleCore
+from .core import SitlOptions
 
 M = mavlink
 
@@ -60,8 +58,6 @@ DEFAULT_RATES_HZ = {"odometry": 250.0, "status": 2.0, "landed": 1.0}
 OFFBOARD_MODE_FRESH_S = 0.5
 """An actuator_motors sample drives the motors only if a direct_actuator offboard_control_mode
 arrived within this much simulated time (PX4 checks the mode against COM_OF_LOSS_T)."""
-RESEND_PERIOD_S = 0.5
-"""Lockstep, before the first answer: re-publish the frozen t = 0 samples this often (wall clock)."""
 
 # PX4 main/sub mode -> vehicle_status.nav_state
 _NAV_STATE = {(1, 0): 0, (2, 0): 1, (3, 0): 2, (4, 4): 3, (4, 3): 4, (4, 5): 5, (5, 0): 10, (6, 0): 14,
@@ -75,22 +71,24 @@ def nav_state(custom_mode: int) -> int:
     return _NAV_STATE.get((main, sub if main == 4 else 0), 4)
 
 
-class DdsVehicle:
-    """The SITL core behind PX4's DDS topics (see module docstring).
+class DdsFace:
+    """PX4's uXRCE-DDS topics on a :class:`sitl.mavlink_vehicle.MavlinkVehicle`'s core: a face of
+    the vehicle's one loop (:meth:`~sitl.mavlink_vehicle.MavlinkVehicle.add_face`), beside its
+    MAVLink links (see module docstring).
 
-    ``run()`` loops until :meth:`stop`; :meth:`poll` is one iteration. The
-    participant is created by :meth:`open` (construction does no I/O).
+    Construction does no I/O; the vehicle's ``open()`` calls :meth:`open` (participant, wake pipe).
+    ``position_hz``: the outer-loop rate whose bucket the companion's link takes as its position
+    sample (scenario t = 0 starts on it).
     """
 
-    def __init__(self, plant, *, options: SitlOptions | None = None, clock=None, events=(), log=None,
-                 domain_id: int = 0, namespace: str = "", interface: str | None = "127.0.0.1",
-                 rates_hz: dict | None = None):
-        self.opt = options or SitlOptions()
-        self.stats = collections.Counter()
-        self.core = VehicleCore(plant, options=self.opt, events=events, log=log, stats=self.stats)
+    def __init__(self, vehicle, *, domain_id: int = 0, namespace: str = "", interface: str | None = "127.0.0.1",
+                 rates_hz: dict | None = None, position_hz: float | None = None):
+        self.vehicle = vehicle
+        self.core = vehicle.core
         self.commander = self.core.commander
-        self.plant = plant
-        self.clock = clock or RealTimeClock()
+        self.plant = vehicle.plant
+        self.stats = vehicle.stats
+        self.opt = vehicle.opt
         self.domain_id = int(domain_id)
         self.namespace = namespace
         self.interface = interface
@@ -98,32 +96,23 @@ class DdsVehicle:
         unknown = set(rates) - set(DEFAULT_RATES_HZ)
         if unknown:
             raise ValueError(f"unknown DDS stream(s) {sorted(unknown)}; known: {', '.join(DEFAULT_RATES_HZ)}")
-        self._dt = plant.dt_s
+        self._dt = self.plant.dt_s
         self._steps = {k: max(1, int(round(1.0 / (v * self._dt)))) for k, v in rates.items()}
         self._next = {k: 0 for k in self._steps}
-        self.position_hz = None
+        self.position_hz = position_hz
         self.dp: Participant | None = None
         self._w = {}
+        self._msgs = None
         self._inbox: collections.deque = collections.deque()
         self._rfd = self._wfd = None
         self._wake_armed = threading.Event()
-        self._stop = threading.Event()
-        self._boundary_done = False
-        self.answered = True
-        self._awaited_us: int | None = None
-        self._sample_sent_perf = 0.0
-        self._t_rx = 0.0
-        self.answer_latency_s: collections.deque = collections.deque(maxlen=200_000)
         self._last_direct_t: float | None = None
         self._status_key = None
-        self._landed_key = None
-        self._wall_resend = 0.0
-        self.core.status_sinks.append(lambda sev, text: None)
+        self._landed_state = None
 
-    # ------------------------------------------------------------------ lifecycle
+    # ------------------------------------------------------------------ lifecycle (face protocol)
     def open(self) -> None:
         self.dp = Participant(self.domain_id, interface=self.interface, namespace=self.namespace)
-        m = self.dp.msgs
         for key, base, name in (("odometry", "fmu/out/vehicle_odometry", "VehicleOdometry"),
                                 ("imu", "fmu/out/sensor_combined", "SensorCombined"),
                                 ("status", "fmu/out/vehicle_status", "VehicleStatus"),
@@ -137,9 +126,7 @@ class DdsVehicle:
                                 ("motors", "fmu/in/actuator_motors", "ActuatorMotors"),
                                 ("command", "fmu/in/vehicle_command", "VehicleCommand")):
             self.dp.reader(base, name, self._listener(key))
-        self._msgs = m
-        if self.opt.log_path:
-            self.core.open_log(self.opt.log_path)
+        self._msgs = self.dp.msgs
 
     def _listener(self, key: str):
         def cb(sample):  # cyclonedds' thread: queue it and wake the loop
@@ -163,27 +150,12 @@ class DdsVehicle:
                 except OSError:
                     pass
         self._rfd = self._wfd = None
-        self.core.close()
 
-    def stop(self) -> None:
-        self._stop.set()
+    def fds(self) -> list:
+        return [self._rfd] if self._rfd is not None else []
 
-    # ------------------------------------------------------------------ loop
-    def run(self, *, duration_s: float | None = None, wall_timeout_s: float | None = None) -> None:
-        wall0 = time.monotonic()
-        while not self._stop.is_set():
-            now = time.monotonic()
-            if wall_timeout_s is not None and now - wall0 > wall_timeout_s:
-                break
-            if duration_s is not None and self.plant.t_s >= duration_s:
-                break
-            wait = self.poll(now)
-            if wait > 0.0 and not self._inbox:
-                select.select([self._rfd], [], [], wait)
-
-    def poll(self, wall_s: float | None = None) -> float:
-        """One iteration: handle what arrived, advance per the clock. Returns the wall time to wait."""
-        wall = time.monotonic() if wall_s is None else wall_s
+    def read(self, wall: float) -> list:
+        """What arrived since the last call, as ``(item, t_rx)`` for :meth:`handle` (in arrival order)."""
         if self._wake_armed.is_set():
             self._wake_armed.clear()
             try:
@@ -191,70 +163,48 @@ class DdsVehicle:
                     pass
             except (BlockingIOError, OSError):
                 pass
-        lock = self.clock.lockstep
+        out = []
         while self._inbox:
-            key, sample, self._t_rx = self._inbox.popleft()
-            self._handle(key, sample, wall)
-            if lock and self.answered:
-                self._advance(math.inf, stop_at_sample=True, wall=wall)
-        target = self.clock.may_step(wall, self.plant.t_s, self.answered)
-        if target is None:
-            if not self._boundary_done:
-                self._advance(self.plant.t_s, stop_at_sample=True, wall=wall)
-            elif lock and not self.clock.engaged and wall - self._wall_resend >= RESEND_PERIOD_S:
-                self._wall_resend = wall
-                self._publish_sample()
-                self._publish_status(force=True)
-                self._publish_landed(force=True)
-        else:
-            self._advance(target, stop_at_sample=lock and not self.clock.free_running, wall=wall)
-        if self.core.truth_log is not None:
-            self.core.truth_log.flush(wall)
-        return self.clock.wait_s(wall, self.plant.t_s, self._next_boundary_step() * self._dt)
+            key, sample, t_rx = self._inbox.popleft()
+            out.append(((key, sample), t_rx))
+        return out
 
-    def _next_boundary_step(self) -> int:
-        nxt = min(self.core.next_step(), min(self._next.values()))
-        return max(nxt, self.plant.step_count + 1) if self._boundary_done else max(nxt, self.plant.step_count)
+    def reset(self) -> None:
+        """Back to boot (the vehicle rebooted): schedules from t = 0, no offboard mode seen."""
+        self._next = {k: 0 for k in self._steps}
+        self._last_direct_t = None
+        self._status_key = None
+        self._landed_state = None
 
-    def _advance(self, until_s: float, *, stop_at_sample: bool, wall: float) -> None:
-        limit = self.plant.t_s + 1.0 if math.isinf(until_s) else until_s
-        while True:
-            if not self._boundary_done:
-                self._boundary_done = True
-                if self._boundary(wall) and stop_at_sample:
-                    return
-            nxt = self._next_boundary_step()
-            if nxt * self._dt > limit + 1e-9:
-                return
-            self.core.plant_step(nxt - self.plant.step_count)
-            self._boundary_done = False
+    # ------------------------------------------------------------------ schedule (face protocol)
+    def due_step(self) -> int:
+        return min(self._next.values())
 
-    def _position_due(self, step: int) -> bool:
-        # the companion's link takes the first sample of each outer period as its position sample
-        # (pmrac_mav.link.dds.link: a bucket rule on the sample time); the timeline starts there too
+    def position_due(self, step: int) -> bool:
+        """The companion's link takes the first sample of each outer period as its position sample
+        (pmrac_mav.link.dds.link: a bucket rule on the sample time)."""
         if self.position_hz is None:
             return step >= self._next["odometry"]
         period = max(1, int(round(1.0 / (self.position_hz * self._dt))))
         return step % period == 0 and step >= self._next["odometry"]
 
-    def _boundary(self, wall: float) -> bool:
-        step = self.plant.step_count
-        landed_changed = self.core.boundary(lambda: self._position_due(step))
-        if landed_changed is not None:
-            self._publish_landed(force=True)
-        elif step >= self._next["landed"]:
-            self._publish_landed(force=True)
+    def emit(self, step: int, wall: float) -> bool:
+        """Everything due at ``step``; True if the lockstep sample (odometry) went out."""
+        state = self.commander.landed_state
+        if state != self._landed_state or step >= self._next["landed"]:
+            self._publish_landed()
         self._publish_status(force=step >= self._next["status"])
-        sample = False
-        if step >= self._next["odometry"]:
-            self._awaited_us = self._t_us()
-            self.answered = False
-            self._sample_sent_perf = time.perf_counter()  # before the write: the answer may beat its return
-            self._publish_sample()
-            self._next["odometry"] = (step // self._steps["odometry"] + 1) * self._steps["odometry"]
-            self.clock.on_sample_sent(wall)
-            sample = True
-        return sample
+        if step < self._next["odometry"]:
+            return False
+        self._publish_sample()
+        self._next["odometry"] = (step // self._steps["odometry"] + 1) * self._steps["odometry"]
+        return True
+
+    def resend(self) -> None:
+        """Lockstep, before the first answer: the frozen t = 0 samples again."""
+        self._publish_sample()
+        self._publish_status(force=True)
+        self._publish_landed()
 
     # ------------------------------------------------------------------ publishing
     def _t_us(self) -> int:
@@ -289,24 +239,29 @@ class DdsVehicle:
             system_id=self.opt.system_id, component_id=self.opt.component_id,
             pre_flight_checks_pass=not self.plant.crashed))
 
-    def _publish_landed(self, force: bool = False) -> None:
+    def _publish_landed(self) -> None:
         step = self.plant.step_count
         self._next["landed"] = (step // self._steps["landed"] + 1) * self._steps["landed"]
-        state = self.commander.landed_state
+        state = self._landed_state = self.commander.landed_state
         landed = state == M.MAV_LANDED_STATE_ON_GROUND
         self._w["landed"](self._msgs.VehicleLandDetected(
             timestamp=self._t_us(), ground_contact=landed, maybe_landed=landed, landed=landed, at_rest=landed))
 
-    # ------------------------------------------------------------------ input
-    def _handle(self, key: str, s, wall: float) -> None:
+    # ------------------------------------------------------------------ input (face protocol)
+    def handle(self, item, _src, wall: float) -> None:
+        key, s = item
         self.stats["rx_" + key] += 1
         t = self.plant.t_s
         if key == "motors":
-            controls = [float(x) for x in s.control[:4]]
+            try:
+                controls = [float(x) for x in s.control[:4]]
+            except (TypeError, ValueError):
+                self.stats["sp_rejected"] += 1
+                return
             if any(math.isinf(x) for x in controls):
                 self.stats["sp_rejected"] += 1  # NaN = stopped; infinity means nothing
                 return
-            self._on_answer(int(s.timestamp_sample), wall)
+            self.vehicle._on_answer(int(s.timestamp_sample), wall)
             fresh = self._last_direct_t is not None and t - self._last_direct_t <= OFFBOARD_MODE_FRESH_S
             if not fresh:
                 self.stats["sp_without_direct_actuator"] += 1
@@ -320,13 +275,6 @@ class DdsVehicle:
                 self.stats["offboard_mode_unsupported"] += 1
         elif key == "command":
             self._command(s)
-
-    def _on_answer(self, t_us: int, wall: float) -> None:
-        if not self.answered and self._awaited_us is not None and (t_us == 0 or t_us >= self._awaited_us):
-            self.answered = True
-            self.clock.on_answer(wall, self.plant.t_s)
-            if t_us == self._awaited_us:
-                self.answer_latency_s.append(self._t_rx - self._sample_sent_perf)
 
     def _command(self, s) -> None:
         if int(s.target_system) not in (0, self.opt.system_id):
@@ -359,95 +307,51 @@ class DdsVehicle:
             target_component=int(s.source_component), from_external=False))
         self._publish_status()
 
-    # ------------------------------------------------------------------ views
-    @property
-    def vehicle(self):
-        return self.plant.vehicle
-
-    @property
-    def params(self):
-        return self.core.params
-
-    @property
-    def t_s(self) -> float:
-        return self.plant.t_s
-
-    @property
-    def timeline_start_s(self) -> float | None:
-        """Plant time of scenario t = 0 (None until it is known)."""
-        return self.core.timeline_start
-
-    @property
-    def armed(self) -> bool:
-        return self.commander.armed
-
-    @property
-    def offboard(self) -> bool:
-        return self.commander.custom_mode == PX4_MODE_OFFBOARD
-
-    def answer_latency_ms(self) -> dict:
-        import numpy as np
-        a = np.asarray(self.answer_latency_s, dtype=float) * 1e3
-        if a.size == 0:
-            return {"n": 0}
-        return {"n": int(a.size), "p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99))}
-
 
 def build_dds_sitl(*, scenario=None, vehicle=None, seed: int | None = None, lockstep: bool = False,
                    lockstep_timeout_s: float | None = None, options: SitlOptions | None = None, sensors=None,
                    log=None, domain_id: int = 0, namespace: str = "", interface: str | None = "127.0.0.1",
-                   rates_hz: dict | None = None) -> DdsVehicle:
-    """A DDS vehicle ready to :meth:`~DdsVehicle.open`, from a scenario or a bare vehicle config
-    (the same set-up as :func:`sitl.mavlink_vehicle.build_sitl`: the sample rate is the
-    scenario's inner-loop rate, the position bucket its outer-loop rate)."""
+                   rates_hz: dict | None = None):
+    """A :class:`~sitl.mavlink_vehicle.MavlinkVehicle` with a :class:`DdsFace`, ready to ``open(urls)``
+    (the same set-up as :func:`sitl.mavlink_vehicle.build_sitl`: the sample rate is the scenario's
+    inner-loop rate, the position bucket its outer-loop rate). ``open(())`` opens no MAVLink link;
+    ``open([url])`` adds MAVLink links beside the DDS face (e.g. the tool port ``inject`` uses)."""
     from pmrac_mav.link.dds.participant import require
 
-    from .clock import DEFAULT_LOCKSTEP_TIMEOUT_S
-    from .mavlink_vehicle import warm_up_plant
-    from .plant import Plant
+    from .mavlink_vehicle import build_sitl
 
     require()  # the dds extra: DdsUnavailable (one line) before anything is built
-    warm_up_plant(scenario.vehicle if scenario is not None else vehicle)
-    opt = options or SitlOptions()
-    events = ()
+    v = build_sitl(scenario=scenario, vehicle=vehicle, seed=seed, lockstep=lockstep,
+                   lockstep_timeout_s=lockstep_timeout_s, options=options, sensors=sensors, log=log)
     rates = dict(rates_hz or {})
     position_hz = None
     if scenario is not None:
-        ini = scenario.initial
-        pos = (ini.position_ned_m[0], ini.position_ned_m[1], 0.0)
-        plant = Plant(scenario.vehicle, physics_rate_hz=scenario.physics_rate_hz, sensors=scenario.sensors,
-                      seed=scenario.seed if seed is None else seed, initial_pos_ned=pos,
-                      initial_yaw_rad=math.radians(ini.yaw_deg))
-        events = scenario.events
         rates.setdefault("odometry", scenario.controller_rates.inner_hz)
         position_hz = scenario.controller_rates.outer_hz
-        delay = opt.timeline_delay_s + (0.0 if ini.on_ground else scenario.reference.takeoff_s)
-        opt = SitlOptions(**{**opt.__dict__, "timeline_delay_s": delay})
-    else:
-        if vehicle is None:
-            raise ValueError("build_dds_sitl needs a scenario or a vehicle")
-        plant = Plant(vehicle, sensors=sensors, seed=0 if seed is None else seed)
-    clock = (LockstepClock(lockstep_timeout_s or DEFAULT_LOCKSTEP_TIMEOUT_S) if lockstep else RealTimeClock())
-    v = DdsVehicle(plant, options=opt, clock=clock, events=events, log=log, domain_id=domain_id,
-                   namespace=namespace, interface=interface, rates_hz=rates)
-    v.position_hz = position_hz
+    v.add_face(DdsFace(v, domain_id=domain_id, namespace=namespace, interface=interface, rates_hz=rates,
+                       position_hz=position_hz))
     return v
 
 
+def dds_face(vehicle) -> DdsFace | None:
+    """The vehicle's DDS face (None without one)."""
+    return next((f for f in vehicle.faces if isinstance(f, DdsFace)), None)
+
+
 class DdsSitlThread:
-    """Run a :class:`DdsVehicle` in a background thread (``with DdsSitlThread(v): ...``)."""
+    """Run a vehicle with a DDS face in a background thread (``with DdsSitlThread(v): ...``); ``urls``:
+    MAVLink links beside the face (default none)."""
 
-    def __init__(self, vehicle: DdsVehicle, *, join_timeout_s: float = 30.0):
+    def __init__(self, vehicle, *, urls=(), join_timeout_s: float = 30.0):
+        from .mavlink_vehicle import SitlThread
+
         self.vehicle = vehicle
-        self.join_timeout_s = join_timeout_s
-        self.thread = threading.Thread(target=vehicle.run, name="sitl-dds", daemon=True)
+        self.urls = tuple(urls)
+        self._thread = SitlThread(vehicle, join_timeout_s=join_timeout_s)
 
-    def __enter__(self) -> DdsVehicle:
-        self.vehicle.open()
-        self.thread.start()
-        return self.vehicle
+    def __enter__(self):
+        self.vehicle.open(self.urls)
+        return self._thread.__enter__()
 
     def __exit__(self, *exc) -> None:
-        self.vehicle.stop()
-        self.thread.join(self.join_timeout_s)
-        self.vehicle.close()
+        self._thread.__exit__(*exc)

@@ -20,6 +20,7 @@ started, by PID (SIGINT, then SIGKILL).
 
 from __future__ import annotations
 
+import math
 import os
 import shutil
 import signal
@@ -28,6 +29,33 @@ import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+
+
+# SIH adds hard-coded sensor noise (sih.cpp, armed: accel std 0.5/1.7/1.4 m/s², gyro 0.14/0.07/0.03 rad/s
+# about x/y/z; measured after PX4's IMU filters at 250 Hz: accel 0.37/1.22/0.99, gyro 0.117/0.055/0.026),
+# 3-8x what EKF2's defaults assume (EKF2_ACC_NOISE 0.35, EKF2_GYR_NOISE 0.015), while its simulated GPS
+# reports eph 0.9 m / 0.4 m/s for 0.2 m / 0.07 m/s of real noise. EKF2 then trusts the IMU too much and
+# its East (body y at yaw 0: the noisiest accel and gyro axes) estimate wanders by up to 0.5 m/s: PX4's own
+# position controller held its estimate within only 0.77 m. EKF2 noise matched to SIH's sensors:
+SIH_EKF2_PARAMS = {"EKF2_ACC_NOISE": 1.0, "EKF2_GYR_NOISE": 0.1}
+
+SIH_STEP_S = 0.004
+"""SIH's physics step (sih.cpp: 250 Hz in SITL)."""
+
+
+def sih_motor_tau_param(command_hz: float, tau_s: float = 0.05) -> float:
+    """``SIH_T_TAU`` that gives motors of time constant ``tau_s`` under commands at ``command_hz``.
+
+    SIH advances its first-order motor model (``u += dt / SIH_T_TAU * (u_sp - u)``, ``dt`` = its
+    4 ms step) only in a step that received a new actuator sample (``Sih::read_motors``), so commands
+    slower than 250 Hz make the motors slower by 250 Hz / rate: at the ~100 Hz of a companion on PX4's
+    default DDS rates the default 50 ms behaved as ~100-125 ms (measured from PX4's ULog: actuator_motors
+    vs SIH's true angular acceleration), a lag the attitude loop is not tuned for (roll diverged at
+    ~1.2 Hz). PX4's own rate loop publishes every step and sees the nominal constant.
+    """
+    if not (math.isfinite(command_hz) and command_hz > 0 and math.isfinite(tau_s) and tau_s > 0):
+        raise ValueError(f"command rate and time constant must be positive, got {command_hz!r}, {tau_s!r}")
+    return tau_s * min(1.0, SIH_STEP_S * command_hz)
 
 
 class Px4NotAvailable(RuntimeError):

@@ -11,8 +11,9 @@ composition of parts a reader can name:
 - :mod:`sitl.links` — the MAVLink connections and their signing;
 - :mod:`sitl.mavlink_services` — command translation, MAVLink FTP answers, version;
 - this module — the MAVLink face (message handlers, HEARTBEAT, forwarding,
-  the offboard setpoint source) and the loop that advances time per the clock;
-  other faces (:mod:`sitl.dds_face`) join the same loop with :meth:`MavlinkVehicle.add_face`.
+  the offboard setpoint source) and the one loop that advances time per the clock;
+  other faces (:mod:`sitl.dds_face`) join that loop with :meth:`MavlinkVehicle.add_face`
+  (a vehicle may run a face and no MAVLink link, or a face beside the tool port).
 
 What it does, as PX4 does it:
 
@@ -153,6 +154,7 @@ class MavlinkVehicle:
         self.links: list = []
         self.signing = SignControl(signing_key)   # MAVLink 2 signing of every link (off without a key)
         self.faces: list = []     # other faces on the same core (e.g. DDS): see add_face
+        self._position_face = None
         self.streams = Streams(plant.dt_s, self.opt.rates_hz)
         self.commands = MavlinkCommands(self)
         self.param_protocol = ParamProtocol(self.params, for_me=self._for_me, send_all=self._send_all,
@@ -209,8 +211,11 @@ class MavlinkVehicle:
 
     # ------------------------------------------------------------------ setup
     def open(self, urls=DEFAULT_URLS) -> None:
+        """Open the MAVLink links ``urls`` (may be empty when a face carries the companion) and every face."""
         for url in urls:
             self.add_link(Link(url, self.opt.system_id, self.opt.component_id))
+        for face in self.faces:
+            face.open()
         if self.opt.log_path:
             self.core.open_log(self.opt.log_path)
 
@@ -219,12 +224,19 @@ class MavlinkVehicle:
         self.signing.attach(link)
 
     def add_face(self, face) -> None:
-        """Another face on this vehicle's core, served by the same loop: ``face.fds()`` (file
-        descriptors to wait on), ``face.read(wall)`` (handle what arrived: core and commander
-        entry points; a lockstep answer calls :meth:`_on_answer`), ``face.emit(step, wall)``
-        (at every boundary, after the MAVLink streams; True if it sent the lockstep sample),
-        ``face.due_step()`` (next step it has something to send, or None), ``face.close()``."""
+        """Another face on this vehicle's core, served by the same loop (:class:`sitl.dds_face.DdsFace`):
+        ``face.open()`` (from :meth:`open`), ``face.fds()`` (file descriptors to wait on),
+        ``face.read(wall)`` (what arrived, as ``(item, t_rx)``; queued with the MAVLink messages and
+        handled in arrival order by ``face.handle(item, face, wall)``, which calls the core and
+        commander entry points and, for a lockstep answer, :meth:`_on_answer`), ``face.emit(step,
+        wall)`` (at every boundary, after the MAVLink streams; True if it sent the lockstep sample),
+        ``face.due_step()`` (next step it has something to send, or None), ``face.resend()``
+        (lockstep, before the first answer), ``face.reset()`` (reboot), ``face.close()``; optional
+        ``face.position_due(step)`` (the outer loop's sample goes out at ``step``: the timeline starts
+        there) replaces the MAVLink streams' rule."""
         self.faces.append(face)
+        if self._position_face is None and hasattr(face, "position_due"):
+            self._position_face = face
 
     def close(self) -> None:
         if self.signing.active or any(self.signing.counts().values()):
@@ -266,9 +278,10 @@ class MavlinkVehicle:
         t_rx = time.perf_counter()
         for link in self.links:
             for msg in link.read():
-                self._pending.append((msg, link, t_rx))
+                self._pending.append((self._handle, msg, link, t_rx))
         for face in self.faces:
-            face.read(wall)
+            for item, t_item in face.read(wall):
+                self._pending.append((face.handle, item, face, t_item))
         if wall - self._wall_hb >= HEARTBEAT_PERIOD_S:
             first = self._wall_hb == -math.inf
             self._wall_hb = wall
@@ -277,8 +290,8 @@ class MavlinkVehicle:
                 self._statustext(M.MAV_SEVERITY_INFO, f"pmrac-mav SITL {PACKAGE_VERSION} (as PX4 v1.13.3)")
         lock = self.clock.lockstep
         while self._pending:
-            msg, link, self._t_rx = self._pending.popleft()
-            self._handle(msg, link, wall)
+            handler, msg, src, self._t_rx = self._pending.popleft()
+            handler(msg, src, wall)
             if lock and self.answered:
                 self._advance(math.inf, stop_at_sample=True, wall=wall)
         target = self.clock.may_step(wall, self.plant.t_s, self.answered)
@@ -288,6 +301,8 @@ class MavlinkVehicle:
             elif lock and not self.clock.engaged and wall - self._wall_resend >= RESEND_PERIOD_S:
                 self._wall_resend = wall
                 self.streams.emit_all(self.core, self.links)
+                for face in self.faces:
+                    face.resend()
         else:
             self._advance(target, stop_at_sample=lock and not self.clock.free_running, wall=wall)
         if self.core.truth_log is not None:
@@ -323,7 +338,8 @@ class MavlinkVehicle:
     def _boundary(self, wall: float) -> bool:
         """Everything due at the current instant; True if an attitude sample went out."""
         step = self.plant.step_count
-        landed = self.core.boundary(lambda: self.streams.position_due(step))
+        pos = self._position_face
+        landed = self.core.boundary(lambda: pos.position_due(step) if pos is not None else self.streams.position_due(step))
         if landed is not None:  # on change, ahead of the samples of this instant
             self._send_all(M.MAVLink_extended_sys_state_message(M.MAV_VTOL_STATE_UNDEFINED, landed))
         sample = self.streams.emit(step, self.core, self.links)
@@ -337,8 +353,10 @@ class MavlinkVehicle:
         return sample
 
     def position_due(self, step: int) -> bool:
-        """True if the outer loop's sample goes out at ``step`` (see :meth:`sitl.streams.Streams.position_due`)."""
-        return self.streams.position_due(step)
+        """True if the outer loop's sample goes out at ``step`` (see :meth:`sitl.streams.Streams.position_due`,
+        or the face's rule when a face carries the companion)."""
+        pos = self._position_face
+        return pos.position_due(step) if pos is not None else self.streams.position_due(step)
 
     def _on_answer(self, time_usec: int, wall: float, resolution_us: int = 1) -> None:
         """A setpoint stamped ``time_usec`` arrived: it answers the awaited sample (lockstep). A stamp of
@@ -519,6 +537,8 @@ class MavlinkVehicle:
         for st in self.streams.ordered:
             st.next_step = 0
         self.streams._next = None
+        for face in self.faces:
+            face.reset()
         self.clock.start(wall, 0.0)
         self._awaited_us = None
         self.answered = False

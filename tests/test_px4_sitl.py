@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sitl.dds_px4 import Px4NotAvailable, Px4Sitl, agent_binary, free_instance, px4_build_dir
+from sitl.dds_px4 import SIH_EKF2_PARAMS, Px4NotAvailable, sih_motor_tau_param, Px4Sitl, agent_binary, free_instance, px4_build_dir
 
 pytestmark = [pytest.mark.px4, pytest.mark.slow]
 
@@ -41,9 +41,26 @@ TAKEOFF_S = 4.0
 HOVER_S = 20.0
 HOVER_TOL_M = float(os.environ.get("PX4_HOVER_TOL_M", "0.3"))  # the target; override to explore
 SETTLE_S = 3.0
-# Attitude gains for PX4's default DDS rates (vehicle_odometry at 100 Hz, jittered 8/12 ms): the
-# built-in gains are tuned for a 500 Hz loop without transport delay and oscillate there.
-PX4_DDS_GAINS = {"k_att": "[4.0, 4.0, 2.0]", "kw": "[0.15, 0.15, 0.15]", "kiw": "[0.10, 0.10, 0.08]"}
+# Gains for a 100 Hz loop on PX4's default DDS rates (vehicle_odometry ~100 Hz, 8/12 ms jitter, ~15 ms
+# of delay): the built-in horizontal disturbance adaptation (gamma_theta_d 1200) is tuned for the 500 Hz
+# / 100 Hz loops of the bundled SITL; at 100 Hz / 50 Hz with 15 ms of delay it chatters (in-process,
+# `pmrac-mav sim` with those rates and delays: motors saturated 45 % of the time, thrust std 1.55 N, vs
+# 0 % / 0.43 N with 100) -- on SIH that saturation cost roll authority and flipped the vehicle.
+PX4_DDS_GAINS = {("adaptive.position", "gamma_theta_d"): "[100.0, 100.0, 5.0]"}
+DDS_INNER_HZ = float(os.environ.get("PX4_DDS_INNER_HZ", "100"))
+"""The rate PX4 sends the inner loop's samples (stock dds_topics.yaml: ~100 Hz; a PX4 built with
+``rate_limit`` 1000 on vehicle_attitude / vehicle_angular_velocity: 250 Hz)."""
+
+
+def _ekf2_params() -> dict:
+    """EKF2 noise matched to SIH's sensors (sitl.dds_px4.SIH_EKF2_PARAMS); ``PX4_STOCK_EKF2=1`` keeps PX4's
+    defaults; ``PX4_PARAMS="NAME=VALUE ..."`` adds or overrides parameters (exploration, e.g.
+    SDLOG_PROFILE=17 to log actuator_motors at full rate)."""
+    return {} if os.environ.get("PX4_STOCK_EKF2") == "1" else dict(SIH_EKF2_PARAMS)
+
+
+def _extra_params() -> dict:
+    return dict(kv.split("=", 1) for kv in os.environ.get("PX4_PARAMS", "").split())
 
 
 def _need(dds: bool) -> None:
@@ -63,9 +80,13 @@ def _free_udp_port() -> int:
 
 def _gains(tmp_path: Path) -> Path:
     text = (ROOT / "configs" / "controllers" / "default.toml").read_text()
-    for key, value in PX4_DDS_GAINS.items():
-        text, n = re.subn(rf"(?m)^{key} = \[[^\]]*\]", f"{key} = {value}", text, count=1)
-        assert n == 1, key
+    for (section, key), value in PX4_DDS_GAINS.items():
+        i = text.index(f"[{section}]")
+        j = text.find("\n[", i + 1)
+        j = len(text) if j < 0 else j
+        block, n = re.subn(rf"(?m)^{key} = \[[^\]]*\]", f"{key} = {value}", text[i:j], count=1)
+        assert n == 1, (section, key)
+        text = text[:i] + block + text[j:]
     path = tmp_path / "px4_dds_gains.toml"
     path.write_text(text)
     return path
@@ -133,25 +154,53 @@ def _flying_s(log: Path) -> float:
 
 def _flight_args(tmp_path: Path, flight_s: float) -> list[str]:
     return ["--arm", "--offboard", "--hover-alt", str(HOVER_ALT_M), "--takeoff", str(TAKEOFF_S),
-            "--flight-duration", str(flight_s), "--outer-hz", "50", "--log", str(tmp_path / "companion.csv"),
+            "--flight-duration", str(flight_s), "--outer-hz", "100", "--log", str(tmp_path / "companion.csv"),
             "--stats", str(tmp_path / "stats.json"), "--quiet", "--connect-timeout", "60"]
 
 
-def _report(name: str, tmp_path: Path, err: dict) -> dict:
+def _extra_run_args() -> list[str]:
+    """``PX4_RUN_ARGS``: more ``pmrac-mav run`` options for exploration (e.g. ``--controller baseline``)."""
+    return os.environ.get("PX4_RUN_ARGS", "").split()
+
+
+def _truth(px4: Px4Sitl, log: Path) -> dict:
+    """PX4's own ULog of the flight: SIH ground truth vs EKF2's estimate vs the companion's reference."""
+    try:
+        from sitl.px4_ulog import analyse
+        ulgs = sorted(px4.rootfs.glob("log/*/*.ulg"))
+        rows = [r for r in csv.DictReader(ln for ln in log.open() if not ln.startswith("#")) if r["flying"] == "1"]
+        ref = [float(rows[-1][f"ref_{a}"]) for a in "ned"]
+        a = analyse(str(ulgs[-1]), hover_from_s=TAKEOFF_S + SETTLE_S - 2.0, hover_s=HOVER_S, companion_ref=ref)
+    except (ImportError, IndexError, OSError, SystemExit) as exc:  # evidence only, never the verdict
+        return {"ulog": f"not analysed: {exc}"}
+    return {"estimate_minus_truth_max_ned_m": a["estimate_minus_truth"]["max_ned_m"],
+            "truth_minus_ref_max_m": a["truth_minus_setpoint"]["max_m"],
+            "truth_roll_pitch_std_deg": a.get("truth_roll_pitch_std_deg")}
+
+
+def _report(name: str, tmp_path: Path, err: dict, px4: Px4Sitl | None = None) -> dict:
     st = json.loads((tmp_path / "stats.json").read_text())
     lat = st.get("latency_ms") or {}
     rate = st["counters"].get("setpoints", 0) / max(st.get("wall_span_s") or 1e-9, 1e-9)
     out = {"mode": name, **err, "inner_loop_hz": round(rate, 1), "latency_p50_ms": lat.get("p50"),
-           "latency_p99_ms": lat.get("p99")}
+           "latency_p99_ms": lat.get("p99"), "load_avg_1min": round(os.getloadavg()[0], 2)}
+    if px4 is not None:
+        out.update(_truth(px4, tmp_path / "companion.csv"))
     print(json.dumps(out))
     return out
 
 
-def _start_px4(tmp_path: Path, *, agent: bool) -> tuple[Px4Sitl, int]:
+def _start_px4(tmp_path: Path, *, agent: bool, motor_command_hz: float | None = None) -> tuple[Px4Sitl, int]:
+    """PX4 SIH; ``motor_command_hz``: the rate the companion commands the motors directly (SIH_T_TAU so
+    that SIH's motors keep the vehicle file's 50 ms at that rate: sitl.dds_px4.sih_motor_tau_param)."""
     instance = free_instance()  # other PX4 instances may run on this machine
     domain = 180 + (os.getpid() + instance) % 50
+    params = {"SYS_FAILURE_EN": 1, "CA_FAILURE_MODE": 1, "UXRCE_DDS_PTCFG": 1, **_ekf2_params()}
+    if motor_command_hz is not None:
+        params["SIH_T_TAU"] = round(sih_motor_tau_param(motor_command_hz), 4)
+    params.update(_extra_params())
     px4 = Px4Sitl(instance=instance, agent_port=_free_udp_port(), domain_id=domain, agent=agent,
-                  params={"SYS_FAILURE_EN": 1, "CA_FAILURE_MODE": 1, "UXRCE_DDS_PTCFG": 1},
+                  params=params,
                   log_dir=str(tmp_path / "px4"))
     px4.start()
     if not px4.wait_for_log("Ready for takeoff", 90):
@@ -163,19 +212,19 @@ def _start_px4(tmp_path: Path, *, agent: bool) -> tuple[Px4Sitl, int]:
 def test_px4_actuators_dds_hover_land_disarm(tmp_path):
     _need(dds=True)
     pytest.importorskip("cyclonedds", reason="needs the dds extra: pip install 'pmrac-mav[dds]'")
-    px4, domain = _start_px4(tmp_path, agent=True)
+    px4, domain = _start_px4(tmp_path, agent=True, motor_command_hz=DDS_INNER_HZ)
     status = _Status(domain)
     comp = None
     try:
         flight_s = TAKEOFF_S + SETTLE_S + HOVER_S + 1.0
         comp = subprocess.Popen(CLI + ["run", "--output", "actuators-dds", "--dds-domain", str(domain),
-                                       "--inner-hz", "100", "--config", str(_gains(tmp_path))]
-                                + _flight_args(tmp_path, flight_s), cwd=ROOT, stdout=subprocess.PIPE,
+                                       "--inner-hz", str(DDS_INNER_HZ), "--config", str(_gains(tmp_path))]
+                                + _flight_args(tmp_path, flight_s) + _extra_run_args(), cwd=ROOT, stdout=subprocess.PIPE,
                                 stderr=subprocess.PIPE, text=True)
         _, stderr = comp.communicate(timeout=flight_s + 120)
         assert comp.returncode == 0, stderr[-3000:]
         err = _hover_error(tmp_path / "companion.csv")
-        _report("actuators-dds", tmp_path, err)
+        _report("actuators-dds", tmp_path, err, px4)
         assert err["hover_s"] >= HOVER_S - 0.5
         assert err["max_m"] <= HOVER_TOL_M, err
         assert status.wait_disarmed(60), "PX4 did not land and disarm after the companion's LAND"
@@ -207,10 +256,10 @@ def _inject_motor1_off(instance: int) -> int | None:
         gcs.close()
 
 
-def _fly_and_inject(tmp_path: Path, run_args: list[str], *, agent: bool) -> dict:
+def _fly_and_inject(tmp_path: Path, run_args: list[str], *, agent: bool, motor_command_hz: float | None = None) -> dict:
     """Hover, inject motor 1 off, keep flying 12 s; error and motor-1 estimate before/after.
     ``{domain}`` and ``{port}`` in ``run_args``: the DDS domain and PX4's onboard MAVLink port."""
-    px4, domain = _start_px4(tmp_path, agent=agent)
+    px4, domain = _start_px4(tmp_path, agent=agent, motor_command_hz=motor_command_hz)
     instance = px4.instance
     comp = None
     try:
@@ -257,8 +306,8 @@ def test_px4_actuators_dds_motor_failure_injection(tmp_path):
     motor, and the vehicle departs from the hover (a quad cannot hover on three rotors)."""
     _need(dds=True)
     pytest.importorskip("cyclonedds", reason="needs the dds extra: pip install 'pmrac-mav[dds]'")
-    out = _fly_and_inject(tmp_path, ["--output", "actuators-dds", "--dds-domain", "{domain}", "--inner-hz", "100",
-                                     "--config", str(_gains(tmp_path))], agent=True)
+    out = _fly_and_inject(tmp_path, ["--output", "actuators-dds", "--dds-domain", "{domain}", "--inner-hz", str(DDS_INNER_HZ),
+                                     "--config", str(_gains(tmp_path))], agent=True, motor_command_hz=DDS_INNER_HZ)
     assert out["ack"] == 0 and out["px4_logged"] and out["px4_stopped_motor"], out  # MAV_RESULT_ACCEPTED
     assert out["error_after_max_m"] is not None and out["error_after_max_m"] > 2.0 * out["error_before_max_m"], out
 
@@ -268,7 +317,7 @@ def test_px4_rates_mavlink_motor_failure_injection(tmp_path):
     (CA_FAILURE_MODE=1) and the vehicle departs from the hover."""
     _need(dds=False)
     out = _fly_and_inject(tmp_path, ["--output", "rates-mavlink", "--connect", "udpin:127.0.0.1:{port}",
-                                     "--inner-hz", "200"], agent=False)
+                                     "--inner-hz", "200", "--config", str(_gains(tmp_path))], agent=False)
     # PX4 logs the accepted injection; its COMMAND_ACK to the ground-station link was not always seen
     # while the onboard link carried the companion (measured), so the log line is the evidence here
     assert out["ack"] in (0, None) and out["px4_logged"] and out["px4_stopped_motor"], out
@@ -283,12 +332,13 @@ def test_px4_rates_mavlink_hover_land_disarm(tmp_path):
         flight_s = TAKEOFF_S + SETTLE_S + HOVER_S + 1.0
         comp = subprocess.Popen(CLI + ["run", "--output", "rates-mavlink",
                                        "--connect", f"udpin:127.0.0.1:{px4.mavlink_onboard_port}",
-                                       "--inner-hz", "200"] + _flight_args(tmp_path, flight_s),
+                                       "--inner-hz", "200", "--config", str(_gains(tmp_path))]
+                                + _flight_args(tmp_path, flight_s) + _extra_run_args(),
                                 cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         _, stderr = comp.communicate(timeout=flight_s + 120)
         assert comp.returncode == 0, stderr[-3000:]
         err = _hover_error(tmp_path / "companion.csv")
-        _report("rates-mavlink", tmp_path, err)
+        _report("rates-mavlink", tmp_path, err, px4)
         assert err["hover_s"] >= HOVER_S - 0.5
         assert err["max_m"] <= HOVER_TOL_M, err
         end = time.monotonic() + 60

@@ -161,7 +161,9 @@ def cmd_sitl(args) -> int:
 
     from dataclasses import replace
 
-    urls = args.connect or list(instance_urls(args.instance))  # bad instance: one-line ValueError
+    # the DDS face carries the companion; by default MAVLink keeps only the tool port (inject, profile play)
+    default_urls = instance_urls(args.instance)  # bad instance: one-line ValueError
+    urls = args.connect or (list(default_urls) if args.dds_domain is None else [default_urls[2]])
     for u in urls:
         parse_url(u)  # bad URL: one-line ValueError
     check_number("--speed", args.speed, 0.0, 1000.0, lo_open=True)
@@ -214,7 +216,7 @@ def cmd_sitl(args) -> int:
     if not args.lockstep and args.speed != 1.0:
         sitl.clock.speed = args.speed
     try:
-        sitl.open(urls) if args.dds_domain is None else sitl.open()
+        sitl.open(urls)
     except OSError as exc:
         sitl.close()
         return _fail("sitl", f"cannot open a link: {exc.strerror or exc}")
@@ -509,8 +511,10 @@ def _add_run(sub) -> None:
     p.add_argument("--dds-namespace", default="", metavar="NS", help="PX4 topic namespace (default none)")
     p.add_argument("--dds-interface", default="127.0.0.1", metavar="ADDR",
                    help="network interface for DDS (default 127.0.0.1; '' = leave CYCLONEDDS_URI alone)")
-    p.add_argument("--dds-inner", choices=("odometry", "imu"), default="odometry",
-                   help="inner loop on vehicle_odometry (default) or sensor_combined gyro with propagated attitude")
+    p.add_argument("--dds-inner", choices=("auto", "odometry", "attitude", "imu"), default="auto",
+                   help="inner-loop samples: auto (default: vehicle_attitude + vehicle_angular_velocity when PX4 "
+                        "sends them, else vehicle_odometry), odometry, attitude, or imu (sensor_combined gyro "
+                        "with propagated attitude)")
     _add_signing(p)
     p.add_argument("--system-id", type=int, help="our MAVLink system id (default 1, the vehicle's)")
     p.add_argument("--target-system", type=int, help="autopilot system id (default: the first heard)")

@@ -174,6 +174,8 @@ def fly(scenario_path: str | Path, *, controller: str = DEFAULT_CONTROLLER, lock
         domain = 100 + os.getpid() % 100  # one DDS domain per run: parallel flights do not meet
         s_args += ["--dds-domain", str(domain)]
         o_args += ["--dds-domain", str(domain)]
+        # the companion speaks DDS: the SITL's MAVLink link on this port is the tool port (inject, profile play)
+        s_args[s_args.index(f"udpout:127.0.0.1:{port}")] = f"udpin:127.0.0.1:{port}"
     if signing_key_file is not None:
         key_arg = ["--signing-key", str(Path(signing_key_file).resolve())]
         s_args += key_arg

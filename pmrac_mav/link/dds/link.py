@@ -8,7 +8,13 @@ messages, taken from :mod:`.px4_msgs`):
 
 ==========================================  ===========================================
 ``rt/fmu/out/vehicle_odometry``             PositionSample (NED) and, with
-                                            ``inner="odometry"``, AttitudeSample (q, ω)
+                                            ``inner="odometry"`` (or ``auto`` on a
+                                            stock PX4), AttitudeSample (q, ω)
+``rt/fmu/out/vehicle_angular_velocity``     ``inner="attitude"`` (or ``auto`` when PX4
+``rt/fmu/out/vehicle_attitude``             publishes it): AttitudeSample per rate
+                                            sample: PX4's filtered body rates + its
+                                            attitude (propagated to the rate sample's
+                                            time if older)
 ``rt/fmu/out/sensor_combined``              ``inner="imu"``: AttitudeSample per IMU
                                             sample PX4 sends: gyro + attitude propagated
                                             from the latest odometry quaternion
@@ -40,7 +46,10 @@ the time sync state.
 
 Stream rates cannot be changed over DDS: they are PX4's ``dds_topics.yaml``
 rate limits (``vehicle_odometry`` 100 Hz; topics without a limit, such as
-``sensor_combined``, are polled every 10 ms = 100 Hz by the client). A
+``sensor_combined``, are polled every 10 ms = 100 Hz by the client;
+``vehicle_angular_velocity`` is not sent by a stock build). With ``rate_limit``
+1000 on ``vehicle_attitude`` and ``vehicle_angular_velocity`` PX4 sends both at
+its IMU rate (250 Hz in SITL, measured), and ``auto`` runs the inner loop on them. A
 STREAM_RATE command is therefore acknowledged locally (counted as
 ``stream_rate_fixed``) and sets the link's own rate limit instead: position
 samples (default 50 Hz) and attitude samples are the first sample of each
@@ -94,6 +103,8 @@ _CMD_FAMILY = {CMD_DO_SET_MODE: "mode", CMD_ARM_DISARM: "arm"}
 OUT = {  # what the link reads: (topic base, message)
     "odometry": ("fmu/out/vehicle_odometry", "VehicleOdometry"),
     "imu": ("fmu/out/sensor_combined", "SensorCombined"),
+    "attitude": ("fmu/out/vehicle_attitude", "VehicleAttitude"),
+    "rates": ("fmu/out/vehicle_angular_velocity", "VehicleAngularVelocity"),
     "status": ("fmu/out/vehicle_status", "VehicleStatus"),
     "landed": ("fmu/out/vehicle_land_detected", "VehicleLandDetected"),
     "ack": ("fmu/out/vehicle_command_ack", "VehicleCommandAck"),
@@ -104,7 +115,9 @@ IN = {  # what the link writes
     "command": ("fmu/in/vehicle_command", "VehicleCommand"),
     "thrust": ("fmu/in/vehicle_thrust_setpoint", "VehicleThrustSetpoint"),
 }
-INNER_SOURCES = ("odometry", "imu")
+INNER_SOURCES = ("auto", "odometry", "attitude", "imu")
+ATTITUDE_MAX_AGE_US = 20_000  # a vehicle_attitude older than this is not paired with a rate sample
+AUTO_HOLD_US = 50_000         # auto: odometry attitude is used again this long after the last rate pair
 DEFAULT_POSITION_HZ = 50.0  # position samples (outer loop) until a STREAM_RATE command says otherwise
 OFFBOARD_PERIOD_S = 0.05   # offboard_control_mode at 20 Hz (PX4 needs > 2 Hz)
 SWITCH_INTERVAL_S = 0.0005
@@ -157,7 +170,8 @@ class DdsAutopilot(AutopilotLink):
     client's ``-n`` (``UXRCE_DDS_NS_IDX``); ``interface``: network interface address
     or name for cyclonedds (``127.0.0.1`` = loopback only; ``None`` = leave
     cyclonedds' own configuration, e.g. ``CYCLONEDDS_URI``, alone); ``inner``:
-    what triggers the inner loop (``odometry`` or ``imu``); ``rotor_xy``: the
+    what triggers the inner loop (``auto``: PX4's vehicle_attitude + vehicle_angular_velocity
+    while they arrive, else vehicle_odometry; ``odometry``; ``attitude``; ``imu``); ``rotor_xy``: the
     vehicle's rotor positions for :func:`motor_map` (None = PX4 order).
     """
 
@@ -165,7 +179,7 @@ class DdsAutopilot(AutopilotLink):
     outputs = frozenset({"motors"})
 
     def __init__(self, *, domain_id: int = 0, namespace: str = "", interface: str | None = "127.0.0.1",
-                 peers: tuple[str, ...] | None = None, inner: str = "odometry", rotor_xy=None,
+                 peers: tuple[str, ...] | None = None, inner: str = "auto", rotor_xy=None,
                  system_id: int = 1, component_id: int = 191, target_system: int = 0):
         super().__init__()
         if inner not in INNER_SOURCES:
@@ -186,6 +200,8 @@ class DdsAutopilot(AutopilotLink):
         self._last_t_us = None
         self._q_ref = None          # (t_us, q) from the latest odometry, for imu propagation
         self._q_prop = None         # (t_us, q) propagated to the latest imu sample
+        self._att = None            # (stamp_us, q) of the latest vehicle_attitude
+        self._last_pair_us = None   # stamp of the latest attitude + rate pair emitted
         self._last_offboard = -1e9
         self._last_offboard_t_us = None
         self._period_us = {"position": int(round(1e6 / DEFAULT_POSITION_HZ)), "attitude": 0}
@@ -199,9 +215,7 @@ class DdsAutopilot(AutopilotLink):
         self._diagnosis: str | None = None
         self._lock = threading.Lock()
         self.t_open_s = None
-        self.notes = (f"DDS domain {self.domain_id}: inner loop on "
-                      + ("vehicle_odometry (PX4 default 100 Hz)" if inner == "odometry"
-                         else "sensor_combined (PX4 default 100 Hz) with attitude propagated from vehicle_odometry")
+        self.notes = (f"DDS domain {self.domain_id}: inner loop on " + _INNER_NOTES[inner]
                       + "; stream rates are set in PX4's dds_topics.yaml, not by commands")
 
     # -- lifecycle -----------------------------------------------------------
@@ -215,7 +229,7 @@ class DdsAutopilot(AutopilotLink):
         self._msgs = self.dp.msgs
         for key, (base, msg) in IN.items():
             self._w[key] = self.dp.writer(base, msg)
-        wanted = ["odometry", "status", "landed", "ack"] + (["imu"] if self.inner == "imu" else [])
+        wanted = ["odometry", "status", "landed", "ack"] + _INNER_TOPICS[self.inner]
         for key in wanted:
             base, msg = OUT[key]
             self._readers[key] = self.dp.reader(base, msg, self._listener(key))
@@ -269,14 +283,17 @@ class DdsAutopilot(AutopilotLink):
         t_us = self._t(stamp)
         q = tuple(float(c) for c in s.q)
         pos_due = self._due("position", stamp)
-        att_due = self.inner == "odometry" and self._due("attitude", stamp, "odometry_att")
+        att_from_odometry = self.inner == "odometry" or (
+            self.inner == "auto" and (self._last_pair_us is None or not 0 <= stamp - self._last_pair_us <= AUTO_HOLD_US))
+        att_due = att_from_odometry and self._due("attitude", stamp, "odometry_att")
         if pos_due:
             self._emit(PositionSample(t_us, tuple(float(c) for c in s.position),
                                       tuple(float(c) for c in s.velocity), t_rx))
-        if self.inner == "odometry":
+        if att_from_odometry:
             if att_due:
+                self.counters["inner_from_odometry"] += 1
                 self._emit(AttitudeSample(t_us, q, tuple(float(c) for c in s.angular_velocity), t_rx))
-        elif all(math.isfinite(c) for c in q):
+        elif self.inner == "imu" and all(math.isfinite(c) for c in q):
             self._q_ref = (t_us, q)
 
     def _due(self, stream: str, stamp_us: int, source: str = "odometry") -> bool:
@@ -300,6 +317,36 @@ class DdsAutopilot(AutopilotLink):
             return False
         self._bucket[stream] = b
         return True
+
+    def _on_attitude(self, s, t_rx: float) -> None:
+        self._seen.add("attitude")
+        q = tuple(float(c) for c in s.q)
+        if all(math.isfinite(c) for c in q):
+            self._att = (int(s.timestamp_sample or s.timestamp), q)
+        else:
+            self.counters["attitude_nonfinite"] += 1
+
+    def _on_rates(self, s, t_rx: float) -> None:
+        """One inner-loop sample per vehicle_angular_velocity: PX4's filtered rates and its attitude of
+        the same IMU sample (propagated over the gap when the attitude is older, at most 20 ms)."""
+        self._seen.add("rates")
+        stamp = int(s.timestamp_sample or s.timestamp)
+        if self._att is None:
+            self.counters["rates_before_attitude"] += 1
+            return
+        t_att, q = self._att
+        age = stamp - t_att
+        if not 0 <= age <= ATTITUDE_MAX_AGE_US:
+            self.counters["rates_attitude_unpaired"] += 1  # attitude stream late, stale or ahead
+            return
+        if not self._due("attitude", stamp, "rates"):
+            return
+        w = tuple(float(c) for c in s.xyz)
+        if age and all(math.isfinite(c) for c in w):
+            q = propagate(q, w, age * 1e-6)
+        self._last_pair_us = stamp
+        self.counters["inner_from_attitude"] += 1
+        self._emit(AttitudeSample(self._t(stamp), q, w, t_rx))  # non-finite: the companion rejects and counts it
 
     def _on_imu(self, s, t_rx: float) -> None:
         self._seen.add("imu")
@@ -428,12 +475,24 @@ class DdsAutopilot(AutopilotLink):
         return self._diagnose_now()
 
     def _diagnose_now(self) -> str | None:
-        if "status" in self._seen and "odometry" in self._seen:
+        needed = {"status", "odometry"} | ({"rates", "attitude"} if self.inner == "attitude" else set())
+        if needed <= self._seen:
             return None
-        return diagnose_topics(self.dp.remote_topics(), self.dp.msgs, self.namespace, self.domain_id)
+        extra = ("attitude", "rates") if self.inner == "attitude" else ()
+        return diagnose_topics(self.dp.remote_topics(), self.dp.msgs, self.namespace, self.domain_id, extra)
 
 
-def diagnose_topics(remote: set[str], msgs, namespace: str, domain_id: int) -> str | None:
+_INNER_TOPICS = {"auto": ["attitude", "rates"], "odometry": [], "attitude": ["attitude", "rates"], "imu": ["imu"]}
+_INNER_NOTES = {
+    "auto": "vehicle_attitude + vehicle_angular_velocity when PX4 sends them (not in PX4's default "
+            "dds_topics.yaml), else vehicle_odometry (PX4 default ~100 Hz)",
+    "odometry": "vehicle_odometry (PX4 default ~100 Hz)",
+    "attitude": "vehicle_attitude + vehicle_angular_velocity (needs rate_limit entries in PX4's dds_topics.yaml)",
+    "imu": "sensor_combined (PX4 default 100 Hz) with attitude propagated from vehicle_odometry",
+}
+
+
+def diagnose_topics(remote: set[str], msgs, namespace: str, domain_id: int, extra: tuple = ()) -> str | None:
     """One line on what is wrong with the PX4 topics seen in ``remote`` (None = nothing wrong)."""
     ns = namespace.strip("/")
     prefix = f"rt/{ns}/fmu/" if ns else "rt/fmu/"
@@ -446,7 +505,7 @@ def diagnose_topics(remote: set[str], msgs, namespace: str, domain_id: int) -> s
         others = sorted({t.split("/fmu/")[0] for t in remote if "/fmu/" in t})
         hint = f" (PX4 topics found under {', '.join(others)}: set the namespace)" if others else ""
         return f"DDS domain {domain_id} has participants but no PX4 topics under {prefix}{hint}"
-    for key in ("odometry", "status", "landed", "ack"):
+    for key in ("odometry", "status", "landed", "ack", *extra):
         base, name = OUT[key]
         want = topic_name(base, msgs.MESSAGES[name], namespace)
         if want in px4:
