@@ -34,6 +34,11 @@ answers it and lets the physics advance to the next sample; offboard loss,
 SIM_ACT_LOSS_T and COM_OF_LOSS_T run on simulated time exactly as behind the
 MAVLink face.
 
+One loop: :class:`DdsFace` is a face of :class:`sitl.mavlink_vehicle.MavlinkVehicle`
+(``add_face``): the same clock, boundaries, lockstep and reboot as the MAVLink face,
+and the MAVLink links the vehicle opens beside it (by default the tool port
+18570 + instance, where ``pmrac-mav inject`` and ``profile play`` connect).
+
 Networking: loopback only by default (cyclonedds configured for 127.0.0.1,
 multicast off, unicast discovery to 127.0.0.1), one DDS domain per vehicle.
 """

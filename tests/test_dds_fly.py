@@ -108,7 +108,8 @@ def test_autopilot_lost_over_dds_is_a_safety_hold(tmp_path):
     dom = _domain(3)
     scen = str(ROOT / "configs" / "scenarios" / "takeoff_hover.toml")
     run_err = tmp_path / "run.err"
-    sitl = subprocess.Popen(CLI + ["sitl", "--dds-domain", str(dom), "--scenario", scen, "--quiet"], cwd=ROOT,
+    sitl = subprocess.Popen(CLI + ["sitl", "--dds-domain", str(dom), "--scenario", scen, "--quiet",
+                                   "-i", str(100 + os.getpid() % 50)], cwd=ROOT,  # its own tool port
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     comp = None
     try:
@@ -138,3 +139,36 @@ def test_autopilot_lost_over_dds_is_a_safety_hold(tmp_path):
             if p is not None and p.poll() is None:
                 p.kill()
                 p.wait(timeout=10)
+
+
+def test_inject_reaches_a_sitl_that_runs_only_the_dds_face(tmp_path):
+    """``sitl --dds-domain N`` keeps the MAVLink tool port (18570 + instance) beside the DDS face:
+    ``pmrac-mav inject`` changes the plant there as with the MAVLink face."""
+    import signal
+
+    instance = 40 + os.getpid() % 50  # far from PX4's instances (1..9) and the default 0
+    stats = tmp_path / "sitl_stats.json"
+    sitl = subprocess.Popen(CLI + ["sitl", "--dds-domain", str(_domain(3)), "-i", str(instance), "--quiet",
+                                   "--stats", str(stats)], cwd=ROOT, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        url = f"udpout:127.0.0.1:{18570 + instance}"
+        end = time.monotonic() + 90.0  # the SITL compiles or loads its kernels first
+        r = None
+        while time.monotonic() < end:
+            assert sitl.poll() is None, sitl.stderr.read()[-2000:]
+            r = _run(["inject", "--connect", url, "motor", "2", "--efficiency", "0.7"], 60)
+            if r.returncode == 0:
+                break
+            time.sleep(1.0)
+        assert r is not None and r.returncode == 0, (r.stdout, r.stderr)
+    finally:
+        if sitl.poll() is None:
+            sitl.send_signal(signal.SIGINT)
+            try:
+                sitl.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                sitl.kill()
+                sitl.wait(timeout=10)
+    counters = json.loads(stats.read_text())["counters"]
+    assert counters.get("rx_PARAM_SET", 0) >= 1, counters

@@ -149,6 +149,40 @@ def test_link_samples_times_and_position_decimation():
     assert sum(type(s) is AttitudeSample for s in got2) == 60
 
 
+def test_auto_inner_source_prefers_px4_attitude_and_rates_and_falls_back_to_odometry():
+    """inner="auto": odometry drives the inner loop until vehicle_attitude + vehicle_angular_velocity
+    arrive (a PX4 built with them in dds_topics.yaml); then one sample per rate sample, its attitude
+    propagated over a gap; stale or missing attitude -> counted, no sample; rates gone -> odometry again."""
+    link, got = _offline_link()
+    base = 1_797_000_000_000_000
+    for k in range(3):
+        link._on_odometry(_odom(base + 8000 * k), 0.0)
+    assert sum(type(s) is AttitudeSample for s in got) == 3 and link.counters["inner_from_odometry"] == 3
+    t = base + 24_000
+    link._on_rates(P.VehicleAngularVelocity(timestamp_sample=t, xyz=[0.0, 0.0, 1.0]), 0.0)
+    assert link.counters["rates_before_attitude"] == 1
+    link._on_attitude(P.VehicleAttitude(timestamp_sample=t - 4000, q=[1.0, 0.0, 0.0, 0.0]), 0.0)
+    got.clear()
+    link._on_rates(P.VehicleAngularVelocity(timestamp_sample=t, xyz=[0.0, 0.0, 1.0]), 0.0)
+    a = got[-1]
+    assert type(a) is AttitudeSample and a.t_us == t - link._base_us and a.omega == (0.0, 0.0, 1.0)
+    assert a.q[3] == pytest.approx(math.sin(0.002), abs=1e-9)  # propagated 4 ms at 1 rad/s about z
+    link._on_odometry(_odom(t + 1000), 0.0)  # while rate pairs arrive odometry gives positions only
+    assert not any(type(s) is AttitudeSample for s in got[1:])
+    link._on_rates(P.VehicleAngularVelocity(timestamp_sample=t + 30_000, xyz=[0.0, 0.0, 0.0]), 0.0)
+    assert link.counters["rates_attitude_unpaired"] == 1  # attitude 34 ms old: not paired
+    link._on_rates(P.VehicleAngularVelocity(timestamp_sample=t + 4000, xyz=[math.nan, 0.0, 0.0]), 0.0)
+    assert math.isnan(got[-1].omega[0])  # the companion's gate rejects and counts it
+    link._on_odometry(_odom(t + 100_000), 0.0)  # no pair for 96 ms: odometry drives the inner loop again
+    assert type(got[-1]) is AttitudeSample and got[-1].t_us == t + 100_000 - link._base_us
+    # inner="attitude" on a PX4 without vehicle_angular_velocity: the diagnosis names the topic
+    line = diagnose_topics({topic_name(b, P.MESSAGES[n]) for b, n in (
+        ("fmu/out/vehicle_odometry", "VehicleOdometry"), ("fmu/out/vehicle_status", "VehicleStatus"),
+        ("fmu/out/vehicle_land_detected", "VehicleLandDetected"), ("fmu/out/vehicle_command_ack", "VehicleCommandAck"),
+        ("fmu/out/vehicle_attitude", "VehicleAttitude"))}, P, "", 0, ("attitude", "rates"))
+    assert "vehicle_angular_velocity" in line and "dds_topics.yaml" in line
+
+
 def test_link_rejects_non_ned_odometry_and_maps_status_and_acks():
     link, got = _offline_link(system_id=1, component_id=191)
     s = _odom(1000)
