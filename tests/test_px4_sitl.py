@@ -79,14 +79,12 @@ def _free_udp_port() -> int:
 
 
 def _gains(tmp_path: Path) -> Path:
+    """The default controller with PX4_DDS_GAINS written in (every other gain derived as by default)."""
     text = (ROOT / "configs" / "controllers" / "default.toml").read_text()
-    for (section, key), value in PX4_DDS_GAINS.items():
-        i = text.index(f"[{section}]")
-        j = text.find("\n[", i + 1)
-        j = len(text) if j < 0 else j
-        block, n = re.subn(rf"(?m)^{key} = \[[^\]]*\]", f"{key} = {value}", text[i:j], count=1)
+    for (section, key), value in PX4_DDS_GAINS.items():  # a written gain overrides its derivation
+        text, n = re.subn(rf"(?m)^\[{re.escape(section)}\][^\n]*\n", lambda m: m.group(0) + f"{key} = {value}\n",
+                          text, count=1)
         assert n == 1, (section, key)
-        text = text[:i] + block + text[j:]
     path = tmp_path / "px4_dds_gains.toml"
     path.write_text(text)
     return path
