@@ -290,6 +290,8 @@ def _fly_and_inject(tmp_path: Path, run_args: list[str], *, agent: bool, motor_c
                "error_after_max_m": round(float(e[after].max()), 3) if after.any() else None,
                "lambda1_before_mean": round(float(lam1[before].mean()), 3),
                "lambda1_after_mean": round(float(lam1[after].mean()), 3) if after.any() else None}
+        px4.stop()  # PX4's ULog is complete once PX4 has exited
+        out.update(_motor1_after_injection(px4))
         print(json.dumps(out))
         return out
     finally:
@@ -298,16 +300,38 @@ def _fly_and_inject(tmp_path: Path, run_args: list[str], *, agent: bool, motor_c
         px4.stop()
 
 
+def _motor1_after_injection(px4: Px4Sitl) -> dict:
+    """From PX4's ULog: motor 1's output (PWM-style 1000..2000) from 1 s to 4 s after PX4 logged the
+    injection -- the evidence of whether PX4 stopped the motor."""
+    try:
+        from pyulog import ULog
+        ulog = ULog(str(sorted(px4.rootfs.glob("log/*/*.ulg"))[-1]), ["actuator_outputs"])
+    except (ImportError, IndexError, OSError) as exc:
+        return {"motor1_output": f"not read: {exc}"}
+    t_inj = next((m.timestamp for m in ulog.logged_messages if "CMD_INJECT_FAILURE, motor 1 off" in m.message), None)
+    data = next((d.data for d in ulog.data_list if d.name == "actuator_outputs" and d.multi_id == 0), None)
+    if t_inj is None or data is None:
+        return {"motor1_output": "no injection or no actuator_outputs in the log"}
+    m = (data["timestamp"] >= t_inj + 1_000_000) & (data["timestamp"] <= t_inj + 4_000_000)
+    out = data["output[0]"][m]
+    return {"motor1_output_min_max": [float(out.min()), float(out.max())] if out.size else None}
+
+
 def test_px4_actuators_dds_motor_failure_injection(tmp_path):
     """MAV_CMD_INJECT_FAILURE (motor 1 off) from a ground-station link while the companion commands the
-    motors over DDS (direct_actuator): PX4 accepts it (SYS_FAILURE_EN=1, CA_FAILURE_MODE=1), stops the
-    motor, and the vehicle departs from the hover (a quad cannot hover on three rotors)."""
+    motors over DDS (direct_actuator): PX4 accepts and logs it (SYS_FAILURE_EN=1, CA_FAILURE_MODE=1),
+    but the motor stop is done by PX4's control allocator, which direct_actuator offboard bypasses:
+    motor 1 keeps the companion's command and the hover holds (measured on PX4 main; PX4 logs
+    "Stopping motors" only once its allocator runs again, after the companion's LAND)."""
     _need(dds=True)
     pytest.importorskip("cyclonedds", reason="needs the dds extra: pip install 'pmrac-mav[dds]'")
+    pytest.importorskip("pyulog", reason="reads PX4's ULog")
     out = _fly_and_inject(tmp_path, ["--output", "actuators-dds", "--dds-domain", "{domain}", "--inner-hz", str(DDS_INNER_HZ),
                                      "--config", str(_gains(tmp_path))], agent=True, motor_command_hz=DDS_INNER_HZ)
-    assert out["ack"] == 0 and out["px4_logged"] and out["px4_stopped_motor"], out  # MAV_RESULT_ACCEPTED
-    assert out["error_after_max_m"] is not None and out["error_after_max_m"] > 2.0 * out["error_before_max_m"], out
+    assert out["ack"] == 0 and out["px4_logged"], out  # MAV_RESULT_ACCEPTED, and PX4 logged it
+    lo_hi = out.get("motor1_output_min_max")
+    assert lo_hi is not None and lo_hi[0] > 1100, out  # still driven (idle/stopped would be <= 1000)
+    assert out["error_after_max_m"] is not None and out["error_after_max_m"] <= HOVER_TOL_M, out
 
 
 def test_px4_rates_mavlink_motor_failure_injection(tmp_path):
