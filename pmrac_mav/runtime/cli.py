@@ -287,7 +287,8 @@ def _add_sitl(sub) -> None:
     p.add_argument("--duration", type=float, default=0.0, metavar="S", help="stop after S s of simulated time")
     p.add_argument("--stats", metavar="FILE", help="write counters, answer latency and peak memory as JSON at exit")
     p.add_argument("--dds-domain", type=int, metavar="N", help="speak uXRCE-DDS (PX4's topics, a native DDS "
-                   "participant in domain N) instead of MAVLink (needs the dds extra)")
+                   "participant in domain N) to the companion (needs the dds extra); MAVLink keeps only the "
+                   "tool port 18570+instance for inject / profile play unless --connect says otherwise")
     _add_signing(p)
     p.add_argument("--quiet", action="store_true", help="no status lines on stderr")
     p.set_defaults(func=cmd_sitl)
