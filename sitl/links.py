@@ -37,6 +37,11 @@ class Link:
     def mav_for_signing(self):
         return self.conn.mav
 
+    @property
+    def has_peer(self) -> bool:
+        """Anything sent goes somewhere: not a listening (``udpin``) link that has heard no one yet."""
+        return not getattr(self.conn, "udp_server", False) or bool(getattr(self.conn, "clients", None))
+
     def send(self, msg) -> None:
         if not self.closed:
             self.conn.write(self.codec.pack(msg))
@@ -86,6 +91,7 @@ class MemoryLink:
     """
 
     fd = None
+    has_peer = True
 
     def __init__(self, system_id: int = 1, component_id: int = AUTOPILOT_COMPONENT_ID):
         self.url = "memory"

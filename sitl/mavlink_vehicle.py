@@ -342,7 +342,7 @@ class MavlinkVehicle:
         landed = self.core.boundary(lambda: pos.position_due(step) if pos is not None else self.streams.position_due(step))
         if landed is not None:  # on change, ahead of the samples of this instant
             self._send_all(M.MAVLink_extended_sys_state_message(M.MAV_VTOL_STATE_UNDEFINED, landed))
-        sample = self.streams.emit(step, self.core, self.links)
+        sample = self.streams.emit(step, self.core, [ln for ln in self.links if getattr(ln, "has_peer", True)])
         for face in self.faces:
             sample = face.emit(step, wall) or sample
         if sample:

@@ -222,7 +222,10 @@ class StreamBuilder:
         return self.plans[name].message(self.values(name, src))
 
     def send(self, name: str, src, links) -> None:
-        """Send stream ``name`` on every link (the fast path where a link has it)."""
+        """Send stream ``name`` on every link (the fast path where a link has it); nothing is built
+        when there is no link (a vehicle whose links have no peer yet)."""
+        if not links:
+            return
         plan = self.plans[name]
         vals = self.values(name, src)
         wire = None
