@@ -24,7 +24,7 @@ from ..core import layout as L
 from ..core.collective import collective_pattern
 from ..core.mathk import quat_to_euler
 from ..jit import kernel
-from sitl.dynamics import X_MOTOR, X_POS, X_Q, X_VEL
+from sitl.dynamics import X_MOTOR, X_OMEGA, X_POS, X_Q, X_VEL
 
 
 def _cols(prefix, names):
@@ -64,6 +64,10 @@ def log_columns(n_rotors: int = 4) -> tuple[tuple[str, str], ...]:
                               "(1 for baseline)")]
         + [(c, "per-rotor pattern diag(Lambda_hat) / collective_hat (observable from the torques)")
            for c in _cols("pattern_hat", rotors)]
+        + [(c, "true body rates FRD (rad/s)") for c in _cols("rate", FRD)]
+        + [("rotor_lost", "rotor declared completely lost (1-n; 0: none)")]
+        + [("failure_mode", "1 while the relaxed-hover failure mode flies the vehicle")]
+        + [("spin_rate", "failure mode: body rate about the spin axis (rad/s)")]
     )
 
 
@@ -100,6 +104,10 @@ C_E_ATT = IDX["e_att_x"]
 C_WIND = IDX["wind_n"]
 C_SATURATED = IDX["saturated"]
 C_COLLECTIVE = IDX["collective_hat"]
+C_RATE = IDX["rate_x"]
+C_ROTOR_LOST = IDX["rotor_lost"]
+C_FAILURE_MODE = IDX["failure_mode"]
+C_SPIN_RATE = IDX["spin_rate"]
 
 
 @kernel
@@ -132,6 +140,13 @@ def log_row(r, t, x, lam, S, ref_pos, wind_ned):
     # collective + pattern (core.collective), the pattern written in place, after the collective
     c_coll = C_COLLECTIVE + sh
     r[c_coll] = collective_pattern(S[L.S_LAM_HAT:L.S_LAM_HAT + nr], nr, r[c_coll + 1:c_coll + 1 + nr])
+    # complete rotor loss (core.rotor_loss), after the n pattern columns
+    sh2 = sh + nr - 4
+    for j in range(3):
+        r[C_RATE + sh2 + j] = x[X_OMEGA + j]
+    r[C_ROTOR_LOST + sh2] = S[L.S_RL_ROTOR]
+    r[C_FAILURE_MODE + sh2] = S[L.S_RL_MODE]
+    r[C_SPIN_RATE + sh2] = S[L.S_RL_SPIN]
 
 
 class FlightLog:
