@@ -194,6 +194,7 @@ class _Ctrl:
 
     thrust_n = [0.0] * 4
     saturated = False
+    rotor_lost = 0  # Controller.rotor_lost: no rotor declared lost
 
     def estimates(self):
         import numpy as np
