@@ -104,8 +104,9 @@ def _fly_companion(scenario: Path, tmp_path: Path, output: str, controller: str)
 def test_companion_through_px4_actuators_dds_holds_the_fault(tmp_path):
     """The companion (``actuators-dds``) flies real PX4 on the plant: take-off, hover, wind, rotor 3 at
     0.8, land. λ̂₃ within 0.03 of 0.8 from 5 s after the fault; the hierarchical controller's post-event
-    peak well below the baseline's flown the same way (measured 0.5x on the full thesis_rotor3_wind,
-    not the in-process 1/3: see the README); no crash; PX4 lands and disarms."""
+    peak well below the baseline's flown the same way (full thesis_rotor3_wind through PX4 with EKF2
+    on GPS: 0.49x on the truth, 0.34x with EKF2's origin offset removed, 0.32x with motion capture;
+    the README's table); no crash; PX4 lands and disarms."""
     if not os.environ.get("MICROXRCE_AGENT"):
         pytest.skip("needs the Micro XRCE-DDS agent: set MICROXRCE_AGENT to the MicroXRCEAgent binary")
     pytest.importorskip("cyclonedds", reason="needs the dds extra: pip install 'pmrac-mav[dds]'")
