@@ -50,7 +50,7 @@ from ..jit import kernel
 from .allocation import thrust_to_command
 from .constants import G
 from .layout import (
-    P_DFV, P_DTW, P_FMAX, P_J, P_MASS, P_RL_AINV, P_RL_ALPHA_BACK, P_RL_ALPHA_ON, P_RL_CONFIRM_S, P_RL_ENABLE,
+    MAX_ROTORS, P_DFV, P_DTW, P_FMAX, P_J, P_MASS, P_RL_AINV, P_RL_ALPHA_BACK, P_RL_ALPHA_ON, P_RL_CONFIRM_S, P_RL_ENABLE,
     P_RL_FIT, P_RL_FLARE_H, P_RL_GROUND_Z, P_RL_HROT, P_RL_KN, P_RL_KP_XY, P_RL_KV_XY, P_RL_KV_Z, P_RL_KW, P_RL_NTILT_MAX, P_RL_PROBE, P_RL_RHO,
     P_RL_S_MIN, P_RL_TAU, P_RL_TILT_MAX, P_RL_V_DESC, P_RL_W_OBS, P_THR_FAC, P_TMAX, P_WM,
     S_CMD, S_RL_ALPHA, S_RL_AXIS_ERR, S_RL_DHAT, S_RL_EVENTS, S_RL_F, S_RL_HOLD, S_RL_MODE, S_RL_NBAR, S_RL_ROTOR,
@@ -105,8 +105,8 @@ def monitor(S, P, t, omega, dt, active):
         S[S_RL_SF + i] += b * (sa - S[S_RL_SF + i])
         if i != lost:
             m0 += P[P_WM + i] * sa
-            m1 += P[P_WM + 4 + i] * sa
-            m2 += P[P_WM + 8 + i] * sa
+            m1 += P[P_WM + MAX_ROTORS + i] * sa
+            m2 += P[P_WM + 2 * MAX_ROTORS + i] * sa
     p, q, r = omega[0], omega[1], omega[2]
     h = _momentum(P, S, lost)
     jx, jy, jz = mat3_vec(P, P_J, p, q, r)
@@ -124,7 +124,7 @@ def monitor(S, P, t, omega, dt, active):
     best_a = -1e9
     best_fit = 1e9
     for i in range(4):
-        w0, w1, w2 = P[P_WM + i], P[P_WM + 4 + i], P[P_WM + 8 + i]
+        w0, w1, w2 = P[P_WM + i], P[P_WM + MAX_ROTORS + i], P[P_WM + 2 * MAX_ROTORS + i]
         sf = S[S_RL_SF + i]
         a_i = 0.0
         if sf >= P[P_RL_S_MIN]:
@@ -179,9 +179,9 @@ def _opposite(P, k):
     """The rotor diagonally opposite ``k`` (0-based): the one farthest from it."""
     best = k
     dmax = -1.0
-    xk, yk = P[P_WM + 4 + k], -P[P_WM + k]
+    xk, yk = P[P_WM + MAX_ROTORS + k], -P[P_WM + k]
     for i in range(4):
-        dx = P[P_WM + 4 + i] - xk
+        dx = P[P_WM + MAX_ROTORS + i] - xk
         dy = -P[P_WM + i] - yk
         d = dx * dx + dy * dy
         if d > dmax:
@@ -252,7 +252,7 @@ def failure_inner(S, P, q, omega, dt, landed):
     rho = P[P_RL_RHO]
     t_o = rho * fn / (2.0 + rho)
     tx0 = P[P_WM + o] * t_o
-    ty0 = P[P_WM + 4 + o] * t_o
+    ty0 = P[P_WM + MAX_ROTORS + o] * t_o
     jx, jy, jz = P[P_J], P[P_J + 4], P[P_J + 8]
     a00 = P[P_DTW] * ws
     a01 = ws * ws * (jy - jz) + ws * h
