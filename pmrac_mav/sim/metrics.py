@@ -148,7 +148,7 @@ def rotor_loss_metrics(log, est, ground_z_m: float = 0.0, loss_t_s: float | None
     t = log.t
     if len(t) == 0:
         return out
-    lam = log.cols("lambda_true", ROTORS)
+    lam = log.cols("lambda_true", getattr(log, "rotors", ROTORS))
     lost = np.nonzero(lam.min(axis=1) <= LOST_EFFICIENCY)[0]
     if len(lost) == 0:
         return out
