@@ -260,3 +260,16 @@ def test_redistributed_pseudo_inverse_fixes_a_rotor_at_zero():
     assert u[0] == 2.0 and u[1] == 0.0 and np.all(u[2:6] > 0.0)
     got = B4[:3] @ (lam[:6] * u[:6])              # thrust, roll and pitch delivered; yaw is what is left
     np.testing.assert_allclose(got, nu[:3], atol=1e-9)
+
+
+def test_quad_only_faces_refuse_more_rotors_in_one_line():
+    """The MAVLink/DDS companion and SITL drive four PX4 quad-X outputs: a hexa is refused, not truncated."""
+    from pmrac_mav.runtime.companion import CompanionCore
+    from sitl.core import VehicleCore
+    from sitl.plant import Plant
+
+    v = load_vehicle("hexa_x")
+    with pytest.raises(ValueError, match="drives 4 motors"):
+        CompanionCore(Controller(v, architecture="unified"))
+    with pytest.raises(ValueError, match="quadrotors"):
+        VehicleCore(Plant(v))

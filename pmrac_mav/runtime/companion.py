@@ -266,6 +266,10 @@ class CompanionCore:
 
     def __init__(self, controller, config: RuntimeConfig | None = None, *, reference=None, log=None,
                  say=None):
+        n = getattr(controller, "n_rotors", 4)
+        if n != 4:
+            raise ValueError(f"the companion drives 4 motors (PX4 quad-X actuator outputs over MAVLink/DDS); "
+                             f"this vehicle has {n} rotors: fly it in-process with `pmrac-mav sim`")
         self.ctrl = controller
         self.cfg = config or RuntimeConfig()
         self.reference_cfg = reference
