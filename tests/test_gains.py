@@ -60,11 +60,11 @@ def test_derived_response_matches_the_tuned_response_within_10_percent(vehicle):
     assert abs(derived["overshoot_frac"] - tuned["overshoot_frac"]) <= 0.10 * max(tuned["overshoot_frac"], 0.01)
 
 
-@pytest.mark.parametrize("name", ["quad_0p5kg", "quad_2kg"])
+@pytest.mark.parametrize("name", ["quad_0p5kg", "quad_2kg", "hexa_x"])
 def test_step_targets_on_other_vehicles(name):
     """1 m North step: 2 % settle within 3 s, overshoot at most 10 % (issue targets), derived gains."""
     v = load_vehicle(name)
-    for arch in ("baseline", "hierarchical"):
+    for arch in ("baseline", "hierarchical" if v.n_rotors == 4 else "unified"):
         s = _step(v, None, arch=arch)
         assert s["settle_2pct_s"] is not None and s["settle_2pct_s"] <= 3.0, (name, arch, s)
         assert s["overshoot_frac"] <= 0.10, (name, arch, s)
