@@ -89,6 +89,25 @@ def test_a_short_outage_is_bridged_and_the_rotor_taken_back():
     assert 0.0 < on[-1] - on[0] < 0.5  # in the failure mode only around the outage
 
 
+def test_after_the_hand_back_the_estimates_are_those_of_before_the_loss():
+    """λ̂ adapts during the ~25 ms before the detection and is frozen in the failure mode; at the
+    hand-back the normal controller must resume on the estimates of before the loss (healthy
+    rotors: λ̂ = 1), not on those of the fault transient — and then fly the outage no worse
+    than the baseline."""
+    sc = load_scenario(SCEN / "edge" / "outage_r3_0p3s.toml")
+    base = simulate(sc, "baseline").metrics["post_event_peak_m"]
+    res = simulate(sc, "unified")
+    log = res.log
+    fm = log.col("failure_mode")
+    on = np.flatnonzero(fm > 0.5)
+    assert on.size, "the outage was not flown in the failure mode"
+    frozen = np.array([log.col(f"lambda_hat_{j}")[on[-1]] for j in range(1, 5)])
+    resumed = np.array([log.col(f"lambda_hat_{j}")[on[-1] + 1] for j in range(1, 5)])
+    assert np.max(np.abs(frozen - 1.0)) > 0.1, frozen      # the transient moved the estimates
+    assert np.max(np.abs(resumed - 1.0)) < 0.02, resumed   # the hand-back restored them
+    assert res.metrics["post_event_peak_m"] <= base, (res.metrics["post_event_peak_m"], base)
+
+
 def test_relaxed_hover_equilibrium_without_the_opposite_rotor_is_the_two_rotor_spin():
     """ρ = 0, no rotor inertia: the neighbours carry m g / 2 each and the spin settles where the yaw
     damping balances their reaction torque, ω = κ m g / D_z (Mueller & D'Andrea 2014)."""

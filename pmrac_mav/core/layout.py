@@ -205,6 +205,14 @@ S_RL_HOLD = _s("rl_hold", 3)           # failure mode: hold point (N, E), 1 once
 S_RL_NBAR = _s("rl_nbar", 3)           # spin axis in body (FRD, points up)
 S_RL_SPIN = _s("rl_spin", 1)           # rad/s, rate about the spin axis
 S_RL_AXIS_ERR = _s("rl_axis_err", 1)   # rad, angle between the spin axis and the commanded thrust direction
+# the effectiveness estimates (attitude channel S_LAM_ATT..S_LMM_FULL, position channel
+# S_LTT..S_LAM_POS) from before a loss, restored when the rotor comes back
+RL_EST_ATT = S_LMM_FULL + 12 - S_LAM_ATT
+RL_EST_POS = S_LAM_POS + R - S_LTT
+S_RL_SNAP_T = _s("rl_snap_t", 1)       # s, time of the next snapshot of the estimates
+S_RL_SNAP_N = _s("rl_snap_n", 1)       # count of snapshots taken (restore needs 2)
+S_RL_SNAP_A = _s("rl_snap_a", RL_EST_ATT + RL_EST_POS)  # the older snapshot (one to two periods old)
+S_RL_SNAP_B = _s("rl_snap_b", RL_EST_ATT + RL_EST_POS)  # the newer snapshot
 S_SIZE = _s.size
 
 # ----------------------------------------------------------------- reference

@@ -22,7 +22,11 @@ fraction is ``α_i = -W_iᵀ r / (|W_i|² s_i)``.  Rotor k is declared lost when
 the failure mode the model treats rotor k as lost and keeps sending it
 ``P_RL_PROBE``; when that probe thrust shows in the residual again
 (``α_k ≤ P_RL_ALPHA_BACK`` for the confirmation time) the rotor is back and
-the normal controller takes over.
+the normal controller takes over, with the adaptive estimates of before the
+loss (:func:`snapshot_estimates`, :func:`restore_estimates`): the laws adapt
+during the tens of ms before the detection and are frozen in the failure
+mode, so without the restore the normal controller would resume on
+estimates of the fault transient (e.g. a neighbour's λ̂ at its bound).
 
 **Failure mode** (:func:`failure_outer`, :func:`failure_inner`).  Outer:
 hold the horizontal position of the detection, descend at ``P_RL_V_DESC``
@@ -55,6 +59,7 @@ from .layout import (
     P_RL_S_MIN, P_RL_TAU, P_RL_TILT_MAX, P_RL_V_DESC, P_RL_W_OBS, P_THR_FAC, P_TMAX, P_WM,
     S_CMD, S_RL_ALPHA, S_RL_AXIS_ERR, S_RL_DHAT, S_RL_EVENTS, S_RL_F, S_RL_HOLD, S_RL_MODE, S_RL_NBAR, S_RL_ROTOR,
     S_RL_SF, S_RL_SLAG, S_RL_SPIN, S_RL_T_COND, S_RL_T_DETECT, S_TC, S_U, S_W_PREV, S_XIW,
+    RL_EST_ATT, RL_EST_POS, S_LOW_T, S_RL_SNAP_A, S_RL_SNAP_B, S_RL_SNAP_N, S_RL_SNAP_T, S_LAM_ATT, S_LTT,
 )
 from .mathk import cross3, mat3T_vec, mat3_vec, quat_to_rotation
 
@@ -172,6 +177,46 @@ def monitor(S, P, t, omega, dt, active):
         S[S_RL_NBAR + 1] = 0.0
         S[S_RL_NBAR + 2] = -1.0
     return 1
+
+
+SNAPSHOT_PERIOD_S = 0.1
+"""Period of the estimate snapshots.  The restored (older) snapshot is one to two periods
+old when a loss is declared, so it predates the loss whenever the detection takes less
+than one period (measured detection delays: 18–76 ms, docs/ROTOR_LOSS.md)."""
+
+
+@kernel
+def snapshot_estimates(S, t):
+    """Every :data:`SNAPSHOT_PERIOD_S` in the normal mode: older snapshot <- newer <- the effectiveness estimates now."""
+    if t < S[S_RL_SNAP_T]:
+        return
+    S[S_RL_SNAP_T] = t + SNAPSHOT_PERIOD_S
+    S[S_RL_SNAP_N] += 1.0
+    for i in range(RL_EST_ATT + RL_EST_POS):
+        S[S_RL_SNAP_A + i] = S[S_RL_SNAP_B + i]
+    for i in range(RL_EST_ATT):
+        S[S_RL_SNAP_B + i] = S[S_LAM_ATT + i]
+    for i in range(RL_EST_POS):
+        S[S_RL_SNAP_B + RL_EST_ATT + i] = S[S_LTT + i]
+
+
+@kernel
+def restore_estimates(S, t):
+    """The rotor is back: the effectiveness estimates of the older snapshot (from before the
+    loss: λ̂ of the attitude channel in every parametrisation, Λ̂_TT and the position
+    channel's λ̂) replace those frozen at the detection; the allocation-floor timers start
+    again.  The disturbance and state-dependent estimates (θ̂_Ap, θ̂_d) keep their values: the wind did not stop with the rotor, and restoring
+    them measured worse on the outage cases (docs/ROTOR_LOSS.md)."""
+    if S[S_RL_SNAP_N] < 1.5:
+        return
+    for i in range(RL_EST_ATT):
+        S[S_LAM_ATT + i] = S[S_RL_SNAP_A + i]
+    for i in range(RL_EST_POS):
+        S[S_LTT + i] = S[S_RL_SNAP_A + RL_EST_ATT + i]
+    for i in range(MAX_ROTORS):
+        S[S_LOW_T + i] = 0.0
+    S[S_RL_SNAP_N] = 0.0
+    S[S_RL_SNAP_T] = t
 
 
 @kernel

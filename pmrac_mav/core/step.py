@@ -26,7 +26,7 @@ from .layout import (
     S_W_PREV, S_XIV, S_XIW,
 )
 from .mathk import clamp, quat_body_z
-from .rotor_loss import failure_inner, failure_outer, monitor
+from .rotor_loss import failure_inner, failure_outer, monitor, restore_estimates, snapshot_estimates
 
 
 @kernel
@@ -208,7 +208,10 @@ def inner_step(S, P, t, q, omega, mix):
         S[S_NACC + MAX_ROTORS + i] -= bzy * sa
         S[S_NACC + 2 * MAX_ROTORS + i] -= bzz * sa
     S[S_NACC_T] += dt
-    monitor(S, P, t, omega, dt, armed and not landed and not first)
+    if monitor(S, P, t, omega, dt, armed and not landed and not first) == 2:
+        restore_estimates(S, t)
+    elif S[S_RL_MODE] < 0.5:
+        snapshot_estimates(S, t)
     if arch != ARCH_BASELINE:
         param = int(P[P_PARAM]) if arch == ARCH_HIERARCHICAL else PARAM_DIAGONAL
         attitude_predictor(S, P, param, omega[0], omega[1], omega[2], S[S_SAVG:S_SAVG + MAX_ROTORS], dt,
