@@ -16,7 +16,7 @@ from .adaptive import attitude_predictor, position_predictor, combine_hierarchic
 from .allocation import allocate, sherman_morrison_setup, thrust_to_command
 from .baseline import attitude_loop, desired_attitude, limit_force, position_loop, rate_loop
 from .layout import (
-    MAX_ROTORS, P_NROT, P_RELEASE_S, S_LOW_T, S_PROBE, P_B4INV,
+    MAX_ROTORS, P_NROT, P_RELEASE_S, P_RL_ENABLE, S_LOW_T, S_PROBE, P_B4INV,
     ARCH_BASELINE, ARCH_HIERARCHICAL, ARCH_UNIFIED, P_ALLOC_LMIN, P_ARCH, P_CANCEL_W, P_DT_MAX, P_DT_MIN, P_FAST_E,
     P_FMAX, P_PARAM,
     P_TAU_M, P_THR_FAC, P_TMAX, PARAM_DIAGONAL, REF_YAW,
@@ -210,8 +210,8 @@ def inner_step(S, P, t, q, omega, mix):
     S[S_NACC_T] += dt
     if monitor(S, P, t, omega, dt, armed and not landed and not first) == 2:
         restore_estimates(S, t)
-    elif S[S_RL_MODE] < 0.5:
-        snapshot_estimates(S, t)
+    elif S[S_RL_MODE] < 0.5 and P[P_RL_ENABLE] > 0.5 and arch != ARCH_BASELINE:
+        snapshot_estimates(S, t)  # only a failure mode hands back, only adaptive laws have estimates
     if arch != ARCH_BASELINE:
         param = int(P[P_PARAM]) if arch == ARCH_HIERARCHICAL else PARAM_DIAGONAL
         attitude_predictor(S, P, param, omega[0], omega[1], omega[2], S[S_SAVG:S_SAVG + MAX_ROTORS], dt,

@@ -61,14 +61,13 @@ def put_parameters(P: np.ndarray, vehicle, design: RotorLossDesign = DEFAULTS) -
     rotor loss and needs no relaxed hover): on another vehicle both are off (threshold > 1, no
     failure mode)."""
     d = design
+    P[L.P_RL_W_OBS] = d.w_obs_rad_s
     if vehicle.n_rotors != 4:
         P[L.P_RL_ENABLE] = 0.0
         P[L.P_RL_ALPHA_ON] = math.inf
         P[L.P_RL_CONFIRM_S] = math.inf
-        P[L.P_RL_W_OBS] = d.w_obs_rad_s
         return
     P[L.P_RL_ENABLE] = 1.0 if d.enable else 0.0
-    P[L.P_RL_W_OBS] = d.w_obs_rad_s
     P[L.P_RL_ALPHA_ON] = d.alpha_on
     P[L.P_RL_ALPHA_BACK] = d.alpha_back
     P[L.P_RL_CONFIRM_S] = d.confirm_s
