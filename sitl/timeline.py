@@ -44,26 +44,31 @@ class TimelinePlayer:
     def apply(self, plant, t: float) -> list:
         """Bring the plant's faults, wind and payload to their values at ``t``; returns new events."""
         new = []
+        # an event is due within 1e-9 s of its time; it is then evaluated at its own time at the
+        # earliest (the timeline functions compare t_s <= t exactly: a clock 1e-12 s short of the
+        # event would otherwise apply the event and evaluate it as not yet happened, for good)
+        t_eval = t
         while self._next < len(self.events) and self.events[self._next].t_s <= t + 1e-9:
             ev = self.events[self._next]
             self._next += 1
             new.append(ev)
+            t_eval = max(t_eval, ev.t_s)
             ramp = getattr(ev, "ramp_s", 0.0) or 0.0
             self._ramp_until = max(self._ramp_until, ev.t_s + ramp)
             if ev.type == "gust":
                 plant.add_gust(ev.amplitude_ned_m_s, ev.t_s, ev.duration_s)
             elif ev.type == "payload":
-                mass, inertia = payload_at(self.events[:self._next], t)
+                mass, inertia = payload_at(self.events[:self._next], t_eval)
                 j = np.asarray(self.vehicle.inertia_kg_m2, dtype=float) + inertia
                 plant.set_mass(self.vehicle.mass_kg + mass, j)
         if new or t <= self._ramp_until + 1e-9:
             done = self.events[:self._next]
-            lam = efficiencies_at(done, t, len(plant.efficiency))
+            lam = efficiencies_at(done, t_eval, len(plant.efficiency))
             for i, v in enumerate(lam):
                 if plant.efficiency[i] != v:
                     plant.set_efficiency(i, float(min(max(v, 0.0), 1.0)))
             if any(e.type == "wind" for e in new) or t <= self._ramp_until + 1e-9:
-                ws = wind_at(done, t)
+                ws = wind_at(done, t_eval)
                 plant.set_wind(ws.mean_ned_m_s, ws.turbulence_m_s, ws.turbulence_tau_s)
         self.applied.extend(new)
         return new

@@ -479,3 +479,32 @@ def test_schema_description():
     assert row[2] == "[0, 1]"
     assert set(REFERENCE_KINDS) == {"hover", "step", "waypoints", "figure8", "circle"}
     assert set(EVENT_TYPES) == {"rotor", "motor_off", "motor_on", "wind", "gust", "payload"}
+
+
+class _Target:
+    """The parts of a plant the timeline player drives."""
+
+    def __init__(self):
+        self.efficiency = np.ones(4)
+        self.wind = None
+
+    def set_efficiency(self, i, v):
+        self.efficiency[i] = v
+
+    def set_wind(self, mean, turbulence_m_s, tau_s):
+        self.wind = np.asarray(mean, dtype=float)
+
+
+def test_timeline_player_applies_an_event_due_a_hair_before_its_time(vehicle):
+    """A clock 1e-12 s short of an event (t - origin in floating point) makes the event due; it must
+    then act at its own time, not be applied as 'not yet happened' and lost (no re-evaluation)."""
+    from sitl.timeline import TimelinePlayer
+
+    wind = WindEvent(t_s=10.0, speed_m_s=3.0, from_deg=270.0)
+    events = [RotorEvent(t_s=25.0, motor=3, efficiency=0.8), wind]
+    player, target = TimelinePlayer(events, vehicle), _Target()
+    for t in (9.999999999999, 24.999999999998, 30.0):
+        player.apply(target, t)
+    assert target.efficiency[2] == pytest.approx(0.8)
+    np.testing.assert_allclose(target.wind, wind_mean_ned(wind), atol=1e-12)
+    assert len(player.applied) == 2
