@@ -157,6 +157,7 @@ def _build_parameters(vehicle: VehicleConfig, config: ControllerConfig, architec
     put(L.P_TMAX, vehicle.thrust_max_n)
     put(L.P_THR_FAC, vehicle.thrust_curve_factor)
     put(L.P_TAU_M, vehicle.motor_tau_s if ad.motor_lag_model else 0.0)
+    put(L.P_IN_DELAY, getattr(ad, "loop_delay_s", 0.0))
     if n == L.HIER_ROTORS:
         # the hierarchical architecture's blocks (quad-X; unified and baseline do not read them)
         put(L.P_VM, basis.V_M)
@@ -232,6 +233,7 @@ def initial_state(P: np.ndarray) -> np.ndarray:
     S[L.S_RL_T_DETECT] = -1.0
     S[L.S_RL_T_COND] = -1.0
     S[L.S_RL_NBAR + 2] = -1.0
+    S[L.S_UH_T:L.S_UH_T + L.U_HIST] = np.nan
     return S
 
 

@@ -105,6 +105,11 @@ class AdaptiveConfig:
     motor_lag_model: bool = param(
         True, doc="drive predictors with the motor-lag model of the sent thrusts (vehicle tau_m)"
     )
+    loop_delay_s: float = param(
+        0.0, unit="s", lo=0.0, hi=0.1,
+        doc="latency from sending a command to seeing its effect in the measurements, beyond the sample "
+            "hold (transport + autopilot + estimator); the predictors compare each measurement with the "
+            "thrusts applied that long before (0: none, the in-process default)")
     allocation_lambda_floor: float = param(
         0.5, lo=0.05, hi=1.0, doc="floor of the effectiveness the allocator acts on (the estimate itself "
                                   "keeps lambda_min): a rotor estimated lost gets at most 1/floor of its share"

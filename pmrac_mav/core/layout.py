@@ -126,6 +126,8 @@ P_RL_NTILT_MAX = _p("rl_ntilt_max", 1) # rad, max angle between the spin axis an
 P_RL_PROBE = _p("rl_probe", 1)         # N, thrust sent to the lost rotor (shows when it works again)
 P_RL_GROUND_Z = _p("rl_ground_z", 1)   # m, NED z of the ground for the descent (the local origin: 0)
 P_RL_FLARE_H = _p("rl_flare_h", 1)     # m, height over which the commanded tilt falls to 0 before touchdown
+# loop latency seen by the predictors (pmrac_mav.core.step.applied_thrust)
+P_IN_DELAY = _p("in_delay", 1)         # s, command -> its effect in the measurements, beyond the sample hold (0: none)
 P_SIZE = _p.size
 
 ARCH_BASELINE, ARCH_UNIFIED, ARCH_HIERARCHICAL = 0, 1, 2
@@ -213,6 +215,11 @@ S_RL_SNAP_T = _s("rl_snap_t", 1)       # s, time of the next snapshot of the est
 S_RL_SNAP_N = _s("rl_snap_n", 1)       # count of snapshots taken (restore needs 2)
 S_RL_SNAP_A = _s("rl_snap_a", RL_EST_ATT + RL_EST_POS)  # the older snapshot (one to two periods old)
 S_RL_SNAP_B = _s("rl_snap_b", RL_EST_ATT + RL_EST_POS)  # the newer snapshot
+# the commands sent, with their times: the delayed motor-lag model of the predictors
+U_HIST = 64                            # entries (covers P_IN_DELAY up to 63 inner periods)
+S_UH_T = _s("uh_t", U_HIST)            # s, send time of each entry (ring; NaN: empty)
+S_UH_U = _s("uh_u", U_HIST * R)        # N, the thrusts sent then (entry-major)
+S_UH_HEAD = _s("uh_head", 1)           # index of the newest entry
 S_SIZE = _s.size
 
 # ----------------------------------------------------------------- reference

@@ -23,7 +23,7 @@ from .layout import (
     S_ALLOC_STATIC, S_ARMED, S_CMD, S_FC, S_FC_BL, S_FROZEN, S_LAM_ALLOC, S_LAM_ATT, S_LAM_HAT, S_LAM_POS, S_LANDED, S_NACC,
     S_NACC_T, S_N_PREV, S_REF, S_REJECTED, S_RL_MODE, S_SATURATED, S_SAVG, S_SLAG, S_T_INNER, S_T_OUTER, S_TAU,
     S_TC, S_TH_AP_ATT, S_TH_AP_POS, S_TH_D_ATT, S_TH_D_POS, S_TH_D_POS_Q, S_THD_POS_F, S_FAST_W, S_U, S_V_PREV,
-    S_W_PREV, S_XIV, S_XIW,
+    S_W_PREV, S_XIV, S_XIW, P_IN_DELAY, S_SCR, S_UH_HEAD, S_UH_T, S_UH_U, U_HIST,
 )
 from .mathk import clamp, quat_body_z
 from .rotor_loss import failure_inner, failure_outer, monitor, restore_estimates, snapshot_estimates
@@ -170,6 +170,88 @@ def release_rotors(S, P, Tc, l, m, yaw, dt, lam_alloc):
 
 
 @kernel
+def _lag_segment(S, i, u, h, tau):
+    """Motor lag of rotor ``i`` over ``h`` seconds at command ``u``; returns the integral of its thrust."""
+    s0 = S[S_SLAG + i]
+    if tau > 0.0:
+        a = math.exp(-h / tau)
+        S[S_SLAG + i] = u + (s0 - u) * a
+        return u * h + (s0 - u) * tau * (1.0 - a)
+    S[S_SLAG + i] = u
+    return u * h
+
+
+@kernel
+def applied_thrust(S, P, t, dt, nr, first):
+    """Thrust applied over the interval the new measurement describes, into ``S_SAVG`` (and ``S_SLAG``).
+
+    The motor-lag model (``τ_m``) driven by what was sent.  Without a loop delay the interval is
+    ``(t - dt, t]`` and the command in force is the last one sent.  With a loop delay
+    ``D = D_act + D_meas`` (``P_IN_DELAY``; a command reaches the motors ``D_act`` after it is sent,
+    a measurement reaches the controller ``D_meas`` after it is taken) the measurement that
+    arrives at ``t`` was made by the commands sent over ``(t - dt - D, t - D]``: the command sent
+    at ``t_j`` is in force, as the measurements see it, from ``t_j + D`` on.  The lag is integrated
+    over the interval piecewise over the commands in force in it (the history ``S_UH_*`` of what
+    was sent, with its send times) and ``S_SAVG`` is the interval's mean — so the predictors
+    compare each measurement with the thrust that made it, not with thrust the vehicle has not
+    felt yet.  ``D`` up to ``U_HIST - 1`` inner periods; before the first command the lag holds.
+    """
+    tau = P[P_TAU_M]
+    D = P[P_IN_DELAY]
+    if D <= 0.0:
+        for i in range(nr):
+            u = S[S_U + i]
+            s0 = S[S_SLAG + i]
+            if tau > 0.0 and dt > 0.0:
+                a = math.exp(-dt / tau)
+                S[S_SLAG + i] = u + (s0 - u) * a
+                S[S_SAVG + i] = u + (s0 - u) * tau / dt * (1.0 - a)
+            else:
+                S[S_SLAG + i] = u
+                S[S_SAVG + i] = u
+        return
+    # record the command in force since the previous step (sent then, at t - dt)
+    h = int(S[S_UH_HEAD])
+    if not first:
+        h = (h + 1) % U_HIST
+        S[S_UH_HEAD] = h
+        S[S_UH_T + h] = t - dt
+        for i in range(nr):
+            S[S_UH_U + h * MAX_ROTORS + i] = S[S_U + i]
+    if dt <= 0.0:
+        for i in range(nr):
+            S[S_SAVG + i] = S[S_SLAG + i]
+        return
+    x0 = t - dt
+    x1 = t
+    acc = S[S_SCR:S_SCR + MAX_ROTORS]
+    for i in range(nr):
+        acc[i] = 0.0
+    cur = -1          # entry in force at the start of the window (-1: none known: hold the lag state)
+    seg = x0
+    for k in range(U_HIST):          # oldest to newest
+        j = (h + 1 + k) % U_HIST
+        tj = S[S_UH_T + j]
+        if math.isnan(tj):
+            continue
+        on = tj + D                  # this command shows from here
+        if on <= x0:
+            cur = j
+            continue
+        if on >= x1:
+            break
+        for i in range(nr):
+            u = S[S_UH_U + cur * MAX_ROTORS + i] if cur >= 0 else S[S_SLAG + i]
+            acc[i] += _lag_segment(S, i, u, on - seg, tau)
+        seg = on
+        cur = j
+    for i in range(nr):
+        u = S[S_UH_U + cur * MAX_ROTORS + i] if cur >= 0 else S[S_SLAG + i]
+        acc[i] += _lag_segment(S, i, u, x1 - seg, tau)
+        S[S_SAVG + i] = acc[i] / dt
+
+
+@kernel
 def inner_step(S, P, t, q, omega, mix):
     """Attitude and rate loops (15), attitude P-MRAC (§5.1), adaptive allocation (§6).
 
@@ -189,18 +271,7 @@ def inner_step(S, P, t, q, omega, mix):
     armed = S[S_ARMED] > 0.5
     landed = S[S_LANDED] > 0.5
     nr = int(P[P_NROT])
-    # applied thrust over the interval: motor-lag model driven by what was sent
-    tau = P[P_TAU_M]
-    for i in range(nr):
-        u = S[S_U + i]
-        s0 = S[S_SLAG + i]
-        if tau > 0.0 and dt > 0.0:
-            a = math.exp(-dt / tau)
-            S[S_SLAG + i] = u + (s0 - u) * a
-            S[S_SAVG + i] = u + (s0 - u) * tau / dt * (1.0 - a)
-        else:
-            S[S_SLAG + i] = u
-            S[S_SAVG + i] = u
+    applied_thrust(S, P, t, dt, nr, first)
     bzx, bzy, bzz = quat_body_z(q[0], q[1], q[2], q[3])
     for i in range(nr):
         sa = S[S_SAVG + i] * dt

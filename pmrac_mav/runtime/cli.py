@@ -333,6 +333,9 @@ def build_companion(args):
     ctrl_cfg = load_controller_config(ctrl_path)
     if args.parametrisation:
         ctrl_cfg = replace(ctrl_cfg, adaptive=replace(ctrl_cfg.adaptive, parametrisation=args.parametrisation))
+    if args.loop_delay is not None:
+        check_number("--loop-delay", args.loop_delay, 0.0, 0.1)
+        ctrl_cfg = replace(ctrl_cfg, adaptive=replace(ctrl_cfg.adaptive, loop_delay_s=float(args.loop_delay)))
     if output == "rates-mavlink":
         from .companion import rates_controller_config
 
@@ -415,8 +418,12 @@ def cmd_run(args) -> int:
     """The companion flight controller process."""
     from .companion import Companion, CompanionError, ConnectionTimeout
 
+    from .gc_pauses import GcPauses, freeze_heap
+
     link, core = build_companion(args)
     comp = Companion(link, core, handle_signals=True)
+    freeze_heap()                        # start-up objects out of the collector's way (see gc_pauses)
+    gc_pauses = GcPauses().install()
     try:
         result = asyncio.run(comp.run())
     except ConnectionTimeout as exc:
@@ -438,7 +445,8 @@ def cmd_run(args) -> int:
                "wall_span_s": result.wall_span_s, "realtime_factor": result.realtime_factor,
                "flight_sim_s": result.flight_sim_s, "flight_wall_s": result.flight_wall_s,
                "flight_realtime_factor": result.flight_realtime_factor, "t0_s": result.t0_s,
-               "estimates_final": result.estimates, "peak_rss_mb": peak_rss_mb(), **link_figures(link)}
+               "estimates_final": result.estimates, "peak_rss_mb": peak_rss_mb(), "gc": gc_pauses.as_dict(),
+               **link_figures(link)}
     if "foreign_datagrams" in summary:  # dropped by the peer lock before any decoding or signature check
         summary["counters"]["foreign_address"] = summary["foreign_datagrams"]
     if args.stats:
@@ -488,6 +496,9 @@ def _add_run(sub) -> None:
     p.add_argument("--lockstep", action="store_true", help="the autopilot is a lockstep SITL: judge telemetry "
                    "staleness on message time (wall-clock limits 30x longer)")
     p.add_argument("--inner-hz", type=float, help=f"attitude sample rate requested (default {C.DEFAULT_INNER_HZ:g})")
+    p.add_argument("--loop-delay", type=float, metavar="S",
+                   help="latency from a motor command to its effect in the autopilot's telemetry, for the "
+                        "predictors (overrides [adaptive] loop_delay_s; 0-0.1 s; see README 'Loop delay')")
     p.add_argument("--outer-hz", type=float, help=f"position sample rate requested (default {C.DEFAULT_OUTER_HZ:g})")
     p.add_argument("--estimates-hz", type=float, help=f"NAMED_VALUE_FLOAT estimates rate "
                    f"(default {C.DEFAULT_ESTIMATES_HZ:g}, 0 = off)")
@@ -684,8 +695,11 @@ def cmd_fly(args) -> int:
         raise ValueError(f"--autopilot must be sitl or px4, got {args.autopilot!r}")
     if args.px4_estimator is not None:
         raise ValueError("--px4-estimator is for --autopilot px4 (PX4's EKF2 on this project's plant)")
+    check_number("--loop-delay", args.loop_delay, 0.0, 0.1)
+    run_args = () if args.loop_delay is None else ("--loop-delay", repr(float(args.loop_delay)))
     try:
         res = fly(args.scenario, controller=args.controller, lockstep=not args.realtime, log_dir=args.log_dir,
+                  run_args=run_args,
                   duration_s=args.duration, seed=args.seed, perfect_sensors=args.perfect_sensors,
                   gcs_url=args.gcs, output=args.output or "actuators-mavlink", signing_key_file=args.signing_key,
                   say=_say("fly", args.quiet or args.json))
@@ -753,6 +767,9 @@ def _add_fly(sub) -> None:
                         "actuators-dds|rates-mavlink the companion through PX4; MICROXRCE_AGENT for DDS)")
     from sitl.px4_hil.defaults import ESTIMATOR_SOURCES
 
+    p.add_argument("--loop-delay", type=float, metavar="S",
+                   help="the companion's loop delay for its predictors ('pmrac-mav run --loop-delay'; "
+                        "default: the controller file's, with --autopilot px4 the one measured on that path)")
     p.add_argument("--px4-estimator", choices=ESTIMATOR_SOURCES, metavar="SOURCE",
                    help="--autopilot px4: what PX4's EKF2 fuses for position: gps (default, PX4's EKF2 defaults), "
                         "gps-matched (EKF2's GPS/baro noise floors set to the plant's sensors) or vision (the plant "

@@ -78,6 +78,8 @@ FAULT_SETTLE_S = 5.0
 SOFT_ATTITUDE_GAINS = {"k_att": "[4.0, 4.0, 2.0]", "kw": "[0.15, 0.15, 0.15]", "kiw": "[0.10, 0.10, 0.08]"}
 """Softened attitude gains an earlier version flew over DDS (for comparisons: ``attitude_gains=``): with
 them the attitude cascade limit-cycles at ~0.7 Hz in the 17-degree wind hover, in-process as on PX4."""
+PX4_LOOP_DELAY_S = {"actuators-dds": 0.0, "rates-mavlink": 0.0}
+"""Loop delay (``--loop-delay``) the companion's predictors use through real PX4 on the plant, per output."""
 DDS_INNER_HZ = 100.0
 RATES_INNER_HZ = 200.0
 
@@ -154,7 +156,7 @@ def fly_px4_companion(scenario_path, *, output: str, controller: str = "hierarch
                       perfect_sensors: bool = False, speed: float = 1.0, px4_dir=None, agent_path=None,
                       inject_url: str | None = None, wall_timeout_s: float | None = None,
                       ready_timeout_s: float = READY_TIMEOUT_S, run_args: tuple = (), estimator: str = "gps",
-                      attitude_gains: dict | None = None, say=None) -> dict:
+                      attitude_gains: dict | None = None, loop_delay_s: float | None = None, say=None) -> dict:
     """Fly ``scenario_path`` with the companion through real PX4 on the plant; the summary dict.
 
     Raises ``ValueError`` / ``ConfigError`` on bad input, :class:`Px4FlyError`
@@ -182,6 +184,10 @@ def fly_px4_companion(scenario_path, *, output: str, controller: str = "hierarch
                          "('heading estimate not stable'); not on --autopilot px4")
     if estimator not in ESTIMATOR_SOURCES:
         raise ValueError(f"--px4-estimator must be one of {', '.join(ESTIMATOR_SOURCES)}, got {estimator!r}")
+    if loop_delay_s is None:
+        loop_delay_s = PX4_LOOP_DELAY_S[output]
+    if not (math.isfinite(loop_delay_s) and 0.0 <= loop_delay_s <= 0.1):
+        raise ValueError(f"--loop-delay must be in [0, 0.1] s, got {loop_delay_s!r}")
     if not (math.isfinite(speed) and 0.05 <= speed <= 2.0):
         raise ValueError(f"speed must be in [0.05, 2] x real time, got {speed!r}")
     path = find_scenario(scenario_path)
@@ -228,6 +234,10 @@ def fly_px4_companion(scenario_path, *, output: str, controller: str = "hierarch
     agent_proc = comp = None
     summary: dict = {}
     cst: dict = {}
+    from .gc_pauses import GcPauses, freeze_heap
+
+    freeze_heap()                                   # the plant thread runs in this process
+    plant_gc = GcPauses().install()
     try:
         thread.start()
         if agent is not None:
@@ -252,7 +262,8 @@ def fly_px4_companion(scenario_path, *, output: str, controller: str = "hierarch
         c_args = [sys.executable, "-m", "pmrac_mav.cli", "run", "--output", output, *link_args,
                   "--scenario", str(path), "--controller", controller, "--arm", "--offboard",
                   "--flight-duration", repr(flight_s), "--log", str(comp_log), "--stats", str(comp_stats),
-                  "--on-exit", "land", "--connect-timeout", "60", *run_args]
+                  "--on-exit", "land", "--connect-timeout", "60", "--loop-delay", repr(float(loop_delay_s)),
+                  *run_args]
         comp = _Proc("the companion", c_args, out / "companion.out", env=dict(os.environ, PYTHONUNBUFFERED="1"))
         say(f"companion pid {comp.pid}: pmrac-mav run --output {output} ({controller})")
         wall = wall_timeout_s if wall_timeout_s is not None else 120.0 + 3.0 * (flight_s + 5.0) / speed
@@ -288,6 +299,7 @@ def fly_px4_companion(scenario_path, *, output: str, controller: str = "hierarch
         thread.join(30.0)
         sim.close()
         px4.cleanup()
+        plant_gc.remove()
     if errors:
         raise errors[0]
     if not cst.get("flew"):
@@ -298,7 +310,8 @@ def fly_px4_companion(scenario_path, *, output: str, controller: str = "hierarch
                     "dds_domain": domain if output == "actuators-dds" else None,
                     "sensors": "HIL noise, GPS white noise (no drift)"
                                + (", external-vision position 50 Hz" if estimator == "vision" else ""),
-                    "px4_estimator": estimator,
+                    "px4_estimator": estimator, "loop_delay_s": loop_delay_s,
+                    "plant_gc": plant_gc.as_dict(), "companion_gc": cst.get("gc"),
                     "log_dir": None if tmp is not None else str(out)})
     if tmp is not None:
         tmp.cleanup()
@@ -451,7 +464,8 @@ def fly_px4_command(args) -> int:
         res = fly_px4_companion(args.scenario, output=args.output, controller=args.controller,
                                 duration_s=args.duration, seed=args.seed, log_dir=args.log_dir,
                                 perfect_sensors=bool(getattr(args, "perfect_sensors", False)),
-                                estimator=getattr(args, "px4_estimator", None) or "gps", say=say)
+                                estimator=getattr(args, "px4_estimator", None) or "gps",
+                                loop_delay_s=getattr(args, "loop_delay", None), say=say)
     except (ValueError, ConfigError) as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr, flush=True)
         return 2
