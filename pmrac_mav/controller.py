@@ -233,7 +233,7 @@ def initial_state(P: np.ndarray) -> np.ndarray:
     S[L.S_RL_T_DETECT] = -1.0
     S[L.S_RL_T_COND] = -1.0
     S[L.S_RL_NBAR + 2] = -1.0
-    S[L.S_UH_T:L.S_UH_T + L.U_HIST] = np.nan
+    S[L.S_UH_T:L.S_UH_T + L.U_HIST] = L.UH_EMPTY
     return S
 
 

@@ -217,7 +217,8 @@ S_RL_SNAP_A = _s("rl_snap_a", RL_EST_ATT + RL_EST_POS)  # the older snapshot (on
 S_RL_SNAP_B = _s("rl_snap_b", RL_EST_ATT + RL_EST_POS)  # the newer snapshot
 # the commands sent, with their times: the delayed motor-lag model of the predictors
 U_HIST = 64                            # entries (covers P_IN_DELAY up to 63 inner periods)
-S_UH_T = _s("uh_t", U_HIST)            # s, send time of each entry (ring; NaN: empty)
+UH_EMPTY = -1.0e30                     # send time of an empty entry
+S_UH_T = _s("uh_t", U_HIST)            # s, send time of each entry (ring; UH_EMPTY: empty)
 S_UH_U = _s("uh_u", U_HIST * R)        # N, the thrusts sent then (entry-major)
 S_UH_HEAD = _s("uh_head", 1)           # index of the newest entry
 S_SIZE = _s.size

@@ -23,7 +23,7 @@ from .layout import (
     S_ALLOC_STATIC, S_ARMED, S_CMD, S_FC, S_FC_BL, S_FROZEN, S_LAM_ALLOC, S_LAM_ATT, S_LAM_HAT, S_LAM_POS, S_LANDED, S_NACC,
     S_NACC_T, S_N_PREV, S_REF, S_REJECTED, S_RL_MODE, S_SATURATED, S_SAVG, S_SLAG, S_T_INNER, S_T_OUTER, S_TAU,
     S_TC, S_TH_AP_ATT, S_TH_AP_POS, S_TH_D_ATT, S_TH_D_POS, S_TH_D_POS_Q, S_THD_POS_F, S_FAST_W, S_U, S_V_PREV,
-    S_W_PREV, S_XIV, S_XIW, P_IN_DELAY, S_SCR, S_UH_HEAD, S_UH_T, S_UH_U, U_HIST,
+    S_W_PREV, S_XIV, S_XIW, P_IN_DELAY, S_SCR, S_UH_HEAD, S_UH_T, S_UH_U, U_HIST, UH_EMPTY,
 )
 from .mathk import clamp, quat_body_z
 from .rotor_loss import failure_inner, failure_outer, monitor, restore_estimates, snapshot_estimates
@@ -232,7 +232,7 @@ def applied_thrust(S, P, t, dt, nr, first):
     for k in range(U_HIST):          # oldest to newest
         j = (h + 1 + k) % U_HIST
         tj = S[S_UH_T + j]
-        if math.isnan(tj):
+        if tj <= UH_EMPTY:
             continue
         on = tj + D                  # this command shows from here
         if on <= x0:
