@@ -26,7 +26,7 @@ import math
 
 from ..jit import kernel
 from .layout import (MAX_ROTORS, P_ALLOC_LMIN, P_B4, P_B4INV, P_INV_THR, P_NROT, P_TMAX, S_DINV,
-                     S_FALLBACKS, S_FIX, S_GI, S_PROBE, S_SCR, S_SMV)
+                     S_ALLOC_EXACT, S_FALLBACKS, S_FIX, S_GI, S_PROBE, S_SCR, S_SMV, S_XA)
 
 SM_DENOM_MIN = 1e-3
 MINIMUM_YAW_MARGIN = 0.15
@@ -198,6 +198,337 @@ def _desaturate(sp, vec, lo, hi, reduce_only, n):
         sp[i] += g * vec[i]
 
 
+# ------------------------------------------------- exact prioritised allocation (n > 4)
+# Scratch offsets inside S[S_XA:], for at most MAX_ROTORS structural variables and the 3
+# artificial variables of phase 1 (XA_NV_MAX columns).
+XA_NV_MAX = MAX_ROTORS + 3
+XA_C = 0                               # 4 × MAX_ROTORS: columns B_4 w_i of the free rotors (T, l, m, n rows)
+XA_UB = XA_C + 4 * MAX_ROTORS          # XA_NV_MAX upper bounds (lower bounds are 0)
+XA_X = XA_UB + XA_NV_MAX               # XA_NV_MAX values
+XA_T = XA_X + XA_NV_MAX                # 3 × XA_NV_MAX simplex tableau B⁻¹ [C_3 | diag(s)]
+XA_B = XA_T + 3 * XA_NV_MAX            # 3 basis indices
+XA_COST = XA_B + 3                     # XA_NV_MAX costs
+XA_IDX = XA_COST + XA_NV_MAX           # MAX_ROTORS: rotor of each structural variable
+XA_FIX = XA_IDX + MAX_ROTORS           # MAX_ROTORS: 1 = held at its bound by the polish
+XA_G = XA_FIX + MAX_ROTORS             # 16: Gram matrix of the selected rows
+XA_GA = XA_G + 16                      # 16: its working copy (invert_spd overwrites it)
+XA_GI = XA_GA + 16                     # 16: its inverse
+XA_ROW = XA_GI + 16                    # 4: selected (independent) rows
+XA_MU = XA_ROW + 4                     # 4: multipliers
+XA_RHS = XA_MU + 4                     # 4: right-hand side over the free variables
+XA_SIZE = XA_RHS + 4
+XA_TOL = 1e-9
+"""Feasibility and optimality tolerance of the exact allocation (N, N m; the demands are O(1–50))."""
+XA_MAX_PIVOTS = 64
+"""Cap on simplex pivots per phase and on active-set iterations of the polish (never reached in
+the tests: the LP has 3 rows and at most 11 columns)."""
+
+
+@kernel
+def _lp_is_basic(X, j):
+    for r in range(3):
+        if int(X[XA_B + r]) == j:
+            return True
+    return False
+
+
+@kernel
+def _simplex(X, nv, use_target, target, sense):
+    """Bounded-variable primal simplex (Dantzig 1963, ch. 18; Bland's rule against cycling).
+
+    Minimises ``Σ cost_j x_j`` over ``C_3 x + diag(s) a = e``, ``0 ≤ x_j ≤ ub_j`` from the
+    tableau in ``X`` (columns ``0..nv-1`` the rotors, ``nv..nv+2`` the artificials).  With
+    ``use_target`` the cost is ``sense · n(x)`` (the yaw row) and the walk stops as soon as
+    ``n(x)`` reaches ``target``.  Returns 1 when optimal or on the target, 0 at the pivot cap.
+    """
+    N = nv + 3
+    for _ in range(XA_MAX_PIVOTS):
+        j = -1
+        dirn = 0.0
+        dj = 0.0
+        for k in range(N):
+            if _lp_is_basic(X, k):
+                continue
+            d = X[XA_COST + k]
+            for r in range(3):
+                d -= X[XA_COST + int(X[XA_B + r])] * X[XA_T + XA_NV_MAX * r + k]
+            if d < -XA_TOL and X[XA_X + k] < X[XA_UB + k] - XA_TOL:
+                j, dirn, dj = k, 1.0, d
+                break
+            if d > XA_TOL and X[XA_X + k] > XA_TOL:
+                j, dirn, dj = k, -1.0, d
+                break
+        if j < 0:
+            return 1
+        step = X[XA_UB + j]                # a bound flip of the entering variable
+        leave = -1
+        to_upper = False
+        for r in range(3):
+            a = dirn * X[XA_T + XA_NV_MAX * r + j]
+            b = int(X[XA_B + r])
+            if a > XA_TOL:
+                t = max(X[XA_X + b], 0.0) / a
+                if t < step or (t == step and leave >= 0 and b < int(X[XA_B + leave])):
+                    step, leave, to_upper = t, r, False
+            elif a < -XA_TOL:
+                t = max(X[XA_UB + b] - X[XA_X + b], 0.0) / (-a)
+                if t < step or (t == step and leave >= 0 and b < int(X[XA_B + leave])):
+                    step, leave, to_upper = t, r, True
+        reached = False
+        if use_target:
+            yaw = 0.0
+            for k in range(nv):
+                yaw += X[XA_C + 3 * MAX_ROTORS + k] * X[XA_X + k]
+            rate = sense * dj * dirn       # d(yaw)/d(step) along this edge (cost = sense · yaw)
+            if rate != 0.0:
+                t = (target - yaw) / rate
+                if 0.0 <= t <= step:
+                    step, leave, reached = t, -1, True
+        X[XA_X + j] += dirn * step
+        for r in range(3):
+            b = int(X[XA_B + r])
+            X[XA_X + b] -= dirn * step * X[XA_T + XA_NV_MAX * r + j]
+        if reached:
+            return 1
+        if leave < 0:
+            X[XA_X + j] = X[XA_UB + j] if dirn > 0.0 else 0.0
+            continue
+        b = int(X[XA_B + leave])
+        X[XA_X + b] = X[XA_UB + b] if to_upper else 0.0
+        piv = X[XA_T + XA_NV_MAX * leave + j]
+        for k in range(N):
+            X[XA_T + XA_NV_MAX * leave + k] /= piv
+        for r in range(3):
+            if r == leave:
+                continue
+            f = X[XA_T + XA_NV_MAX * r + j]
+            if f != 0.0:
+                for k in range(N):
+                    X[XA_T + XA_NV_MAX * r + k] -= f * X[XA_T + XA_NV_MAX * leave + k]
+        X[XA_B + leave] = j
+    return 0
+
+
+@kernel
+def _gram_inverse(X, k):
+    """``X[XA_GI] = G⁻¹`` of the leading k×k block of the Gram matrix ``X[XA_G]``; 0 if singular."""
+    for i in range(16):
+        X[XA_GA + i] = X[XA_G + i]
+    return invert_spd(X[XA_GA:XA_GA + 16], X[XA_GI:XA_GI + 16], k)
+
+
+@kernel
+def _polish(X, nv, nrows, e0, e1, e2, e3):
+    """Least-norm point of the optimal set: ``min ½‖x‖²`` s.t. the first ``nrows`` rows of
+    ``C x = e`` and ``0 ≤ x ≤ ub``, variables with ``XA_FIX = 1`` held where they are.
+
+    Primal active-set method for a strictly convex QP (Nocedal & Wright, *Numerical
+    Optimization*, 2nd ed. 2006, Alg. 16.3; the form Härkegård uses for control allocation,
+    "Efficient active set algorithms for solving constrained least squares problems in aircraft
+    control allocation", IEEE CDC 2002), started from the feasible simplex point, so every
+    iterate stays feasible.  Rows that are dependent over the free variables (e.g. yaw = -c·roll
+    on the boundary face) are dropped by Gram–Schmidt, which is exact because the iterate already
+    satisfies them.  Stops at the optimum or the iteration cap (then the last feasible iterate).
+    """
+    e = (e0, e1, e2, e3)
+    for _ in range(XA_MAX_PIVOTS):
+        # right-hand side over the free variables; the working set are the held variables and
+        # those sitting on a bound
+        for a in range(nrows):
+            acc = e[a]
+            for k in range(nv):
+                if X[XA_FIX + k] > 0.5:
+                    acc -= X[XA_C + MAX_ROTORS * a + k] * X[XA_X + k]
+            X[XA_RHS + a] = acc
+        # independent rows over the free variables (Gram–Schmidt on the row vectors)
+        nsel = 0
+        for a in range(nrows):
+            X[XA_ROW + nsel] = a
+            nsel += 1
+            for b in range(nsel):
+                ra = int(X[XA_ROW + b])
+                acc = 0.0
+                for k in range(nv):
+                    if X[XA_FIX + k] < 0.5:
+                        acc += X[XA_C + MAX_ROTORS * a + k] * X[XA_C + MAX_ROTORS * ra + k]
+                X[XA_G + 4 * (nsel - 1) + b] = acc
+                X[XA_G + 4 * b + (nsel - 1)] = acc
+            # keep row a only if the Gram matrix stays invertible
+            if _gram_inverse(X, nsel) == 0:
+                nsel -= 1
+        if nsel == 0:
+            return
+        _gram_inverse(X, nsel)
+        # μ = G⁻¹ rhs; the equality-constrained minimiser over the free set is C_Fᵀ μ
+        for b in range(nsel):
+            acc = 0.0
+            for c in range(nsel):
+                acc += X[XA_GI + 4 * b + c] * X[XA_RHS + int(X[XA_ROW + c])]
+            X[XA_MU + b] = acc
+        alpha = 1.0
+        block = -1
+        moved = 0.0
+        for k in range(nv):
+            if X[XA_FIX + k] > 0.5:
+                continue
+            z = 0.0
+            for b in range(nsel):
+                z += X[XA_C + MAX_ROTORS * int(X[XA_ROW + b]) + k] * X[XA_MU + b]
+            p = z - X[XA_X + k]
+            moved = max(moved, abs(p))
+            if p < 0.0 and X[XA_X + k] + alpha * p < 0.0:
+                alpha = max(X[XA_X + k], 0.0) / -p
+                block = k
+            elif p > 0.0 and X[XA_X + k] + alpha * p > X[XA_UB + k]:
+                alpha = max(X[XA_UB + k] - X[XA_X + k], 0.0) / p
+                block = k
+        if moved > XA_TOL:
+            for k in range(nv):
+                if X[XA_FIX + k] > 0.5:
+                    continue
+                z = 0.0
+                for b in range(nsel):
+                    z += X[XA_C + MAX_ROTORS * int(X[XA_ROW + b]) + k] * X[XA_MU + b]
+                X[XA_X + k] += alpha * (z - X[XA_X + k])
+            if block >= 0:
+                X[XA_X + block] = 0.0 if X[XA_X + block] < 0.5 * X[XA_UB + block] else X[XA_UB + block]
+                X[XA_FIX + block] = 1.0
+            continue
+        # stationary on the free set: release the held bound variable whose multiplier is
+        # most negative (held variables of the simplex face, XA_FIX = 2, stay)
+        worst = -1
+        viol = XA_TOL
+        for k in range(nv):
+            if X[XA_FIX + k] < 0.5 or X[XA_FIX + k] > 1.5:
+                continue
+            g = 0.0
+            for b in range(nsel):
+                g += X[XA_C + MAX_ROTORS * int(X[XA_ROW + b]) + k] * X[XA_MU + b]
+            if X[XA_X + k] <= 0.5 * X[XA_UB + k]:
+                v = g - X[XA_X + k]        # > 0: raising it from 0 lowers the cost
+            else:
+                v = X[XA_X + k] - g        # > 0: lowering it from ub lowers the cost
+            if v > viol:
+                worst, viol = k, v
+        if worst < 0:
+            return
+        X[XA_FIX + worst] = 0.0
+
+
+@kernel
+def exact_allocate(S, P, lam_diag, T_c, l, m, yaw, u):
+    """Exact prioritised allocation for n > 4: ``T_c``, roll and pitch exactly, yaw the closest
+    attainable value, then the least-norm rotor thrusts.
+
+    The rotors the allocator trusts (weight ``w_i = lam_diag_i ≥ inverse_threshold``, not
+    released) are the variables ``0 ≤ u_i ≤ T_max`` with estimated effect ``B_4 W u``; a released
+    rotor keeps its probe thrust and its estimated effect comes off ``ν`` first.  Three stages,
+    each exact in exact arithmetic:
+
+    1. phase 1 of the simplex: is ``[T_c, l, m]`` attainable at all?  If not, return 0 (the
+       caller falls back to PX4's sequential desaturation, which trades roll/pitch and thrust);
+    2. phase 2: walk the polytope ``{u : B_3 W u = [T_c, l, m], 0 ≤ u ≤ T_max}`` towards the
+       yaw demand ``n`` and stop on it; if it lies outside the attainable interval the walk
+       ends on the boundary vertex ``n* = min or max`` — the closest attainable yaw;
+    3. among all thrusts that give ``[T_c, l, m, n*]`` (on the boundary: the optimal face of
+       stage 2, fixed by the nonzero reduced costs) the least-norm one (:func:`_polish`), so
+       the result is continuous with the pseudo-inverse solution and no rotor is pushed to a
+       limit it does not need to be at.
+
+    This is the lexicographic (priority) formulation of constrained control allocation
+    (Bodson, "Evaluation of optimization methods for control allocation", JGCD 25(4), 2002;
+    Härkegård 2002, sequential least squares) with the yaw stage solved as a linear programme
+    (the attainable yaw at fixed thrust, roll and pitch is an interval).  Writes ``u`` (N)
+    and returns 1 on success; 0 when ``[T_c, l, m]`` is not attainable or fewer than four
+    rotors are trusted.
+    """
+    X = S[S_XA:S_XA + XA_SIZE]
+    n = int(P[P_NROT])
+    Tmax = P[P_TMAX]
+    thr = P[P_INV_THR]
+    e0, e1, e2, e3 = T_c, l, m, yaw
+    nv = 0
+    for i in range(n):
+        p = S[S_PROBE + i]
+        if p > 0.0:
+            e = lam_diag[i] * p
+            e0 -= e * P[P_B4 + i]
+            e1 -= e * P[P_B4 + MAX_ROTORS + i]
+            e2 -= e * P[P_B4 + 2 * MAX_ROTORS + i]
+            e3 -= e * P[P_B4 + 3 * MAX_ROTORS + i]
+        elif lam_diag[i] >= thr:
+            X[XA_IDX + nv] = i
+            for a in range(4):
+                X[XA_C + MAX_ROTORS * a + nv] = lam_diag[i] * P[P_B4 + MAX_ROTORS * a + i]
+            X[XA_UB + nv] = Tmax
+            nv += 1
+    if nv < 4:
+        return 0
+    # phase 1 from u = 0: artificials a_r = |e_r| in the basis, tableau diag(s) [C_3 | diag(s)]
+    ev = (e0, e1, e2)
+    for k in range(nv):
+        X[XA_X + k] = 0.0
+        X[XA_COST + k] = 0.0
+    for r in range(3):
+        sg = 1.0 if ev[r] >= 0.0 else -1.0
+        X[XA_UB + nv + r] = 1e30
+        X[XA_X + nv + r] = abs(ev[r])
+        X[XA_COST + nv + r] = 1.0
+        X[XA_B + r] = nv + r
+        for k in range(nv):
+            X[XA_T + XA_NV_MAX * r + k] = sg * X[XA_C + MAX_ROTORS * r + k]
+        for q in range(3):
+            X[XA_T + XA_NV_MAX * r + nv + q] = 1.0 if q == r else 0.0
+    if _simplex(X, nv, False, 0.0, 1.0) == 0:
+        return 0
+    infeasible = 0.0
+    for r in range(3):
+        infeasible += X[XA_X + nv + r]
+    if infeasible > XA_TOL * (1.0 + abs(e0) + abs(e1) + abs(e2)):
+        return 0
+    for r in range(3):
+        X[XA_UB + nv + r] = 0.0            # artificials stay at 0 from here on
+        X[XA_X + nv + r] = 0.0
+        X[XA_COST + nv + r] = 0.0
+    # phase 2: towards the yaw demand, stopping on it
+    y0 = 0.0
+    for k in range(nv):
+        y0 += X[XA_C + 3 * MAX_ROTORS + k] * X[XA_X + k]
+    reached = abs(e3 - y0) <= XA_TOL
+    if not reached:
+        sense = 1.0 if e3 < y0 else -1.0
+        for k in range(nv):
+            X[XA_COST + k] = sense * X[XA_C + 3 * MAX_ROTORS + k]
+        _simplex(X, nv, True, e3, sense)
+        y1 = 0.0
+        for k in range(nv):
+            y1 += X[XA_C + 3 * MAX_ROTORS + k] * X[XA_X + k]
+        reached = abs(e3 - y1) <= XA_TOL
+        e3 = e3 if reached else y1
+    # the polish: on the yaw boundary the nonbasic variables with a nonzero reduced cost
+    # define the optimal face and stay (2); other variables on a bound start in the working set (1)
+    for k in range(nv):
+        X[XA_FIX + k] = 0.0
+        x = X[XA_X + k]
+        lo_b = x <= XA_TOL
+        hi_b = x >= X[XA_UB + k] - XA_TOL
+        if lo_b or hi_b:
+            X[XA_X + k] = 0.0 if lo_b else X[XA_UB + k]
+            X[XA_FIX + k] = 1.0
+            if not reached and not _lp_is_basic(X, k):
+                d = X[XA_COST + k]
+                for r in range(3):
+                    d -= X[XA_COST + int(X[XA_B + r])] * X[XA_T + XA_NV_MAX * r + k]
+                if abs(d) > XA_TOL:
+                    X[XA_FIX + k] = 2.0
+    _polish(X, nv, 4 if reached else 3, e0, e1, e2, e3)
+    for i in range(n):
+        u[i] = S[S_PROBE + i] if S[S_PROBE + i] > 0.0 else 0.0
+    for k in range(nv):
+        u[int(X[XA_IDX + k])] = min(max(X[XA_X + k], 0.0), Tmax)
+    return 1
+
+
 @kernel
 def allocate(S, P, mode, lam_diag, T_c, l, m, yaw, mix, u):
     """Rotor thrusts ``u`` (N) for ``ν = [T_c, l, m, n]``, desaturated and clipped (n rotors).
@@ -222,6 +553,8 @@ def allocate(S, P, mode, lam_diag, T_c, l, m, yaw, mix, u):
     Tmax = P[P_TMAX]
     thr = P[P_INV_THR]
     n = int(P[P_NROT])
+    o0, o1, o2, o3 = T_c, l, m, yaw
+    nu0, nu1, nu2, nu3 = T_c, l, m, yaw
     if mode == 3:
         w = S[S_SCR:S_SCR + MAX_ROTORS]
         fix = S[S_FIX:S_FIX + MAX_ROTORS]
@@ -256,6 +589,7 @@ def allocate(S, P, mode, lam_diag, T_c, l, m, yaw, mix, u):
                     l -= e * P[P_B4 + MAX_ROTORS + i]
                     m -= e * P[P_B4 + 2 * MAX_ROTORS + i]
                     yaw -= e * P[P_B4 + 3 * MAX_ROTORS + i]
+            nu0, nu1, nu2, nu3 = T_c, l, m, yaw
             # redistributed pseudo-inverse: a rotor the generalised inverse drives past 0 or T_max is
             # fixed at that limit and ν re-solved over the others, while at least 4 stay free
             for _ in range(n - 4):
@@ -302,6 +636,17 @@ def allocate(S, P, mode, lam_diag, T_c, l, m, yaw, mix, u):
         u[i] = T_c * mix[0, i] + l * mix[1, i] + m * mix[2, i]
         if mode == 3 and S[S_FIX + i] > 0.0:
             u[i] += S[S_FIX + i]
+    if mode == 3 and not _delivers(S, P, lam_diag, nu0, nu1, nu2, nu3, yaw, mix, u, n, Tmax):
+        # the redistributed pseudo-inverse does not deliver ν inside the limits: the exact
+        # prioritised solution (thrust, roll, pitch exact, yaw closest) when thrust, roll and
+        # pitch are attainable; PX4's sequential desaturation when they are not
+        if exact_allocate(S, P, lam_diag, o0, o1, o2, o3, u) == 1:
+            S[S_ALLOC_EXACT] += 1.0
+            return _clip_report(u, n, Tmax)
+        for i in range(n):
+            u[i] = T_c * mix[0, i] + l * mix[1, i] + m * mix[2, i]
+            if S[S_FIX + i] > 0.0:
+                u[i] += S[S_FIX + i]
     _desaturate(u, mix[0], 0.0, Tmax, True, n)
     _desaturate(u, mix[1], 0.0, Tmax, False, n)
     _desaturate(u, mix[2], 0.0, Tmax, False, n)
@@ -309,6 +654,12 @@ def allocate(S, P, mode, lam_diag, T_c, l, m, yaw, mix, u):
         u[i] += yaw * mix[3, i]
     _desaturate(u, mix[3], 0.0, Tmax * (1.0 + MINIMUM_YAW_MARGIN), False, n)
     _desaturate(u, mix[0], 0.0, Tmax, True, n)
+    return _clip_report(u, n, Tmax)
+
+
+@kernel
+def _clip_report(u, n, Tmax):
+    """Final clip of the rotor thrusts to ``[0, T_max]`` (non-finite → 0); 1 if any is on a limit."""
     sat = 0
     for i in range(n):
         if not math.isfinite(u[i]):
@@ -320,6 +671,21 @@ def allocate(S, P, mode, lam_diag, T_c, l, m, yaw, mix, u):
             u[i] = Tmax
             sat = 1
     return sat
+
+
+@kernel
+def _delivers(S, P, lam_diag, nu0, nu1, nu2, nu3, yaw, mix, u, n, Tmax):
+    """Mode 3: does ``u + yaw · mix[3]`` (the redistributed pseudo-inverse) lie in ``[0, T_max]``
+    and give the estimated yaw ``nu3`` (it does not when the redistribution gave yaw up)?"""
+    thr = P[P_INV_THR]
+    y = 0.0
+    for i in range(n):
+        ui = u[i] + yaw * mix[3, i]
+        if ui < -XA_TOL or ui > Tmax + XA_TOL:
+            return False
+        if S[S_PROBE + i] <= 0.0 and lam_diag[i] >= thr:
+            y += lam_diag[i] * P[P_B4 + 3 * MAX_ROTORS + i] * ui
+    return abs(y - nu3) <= 1e-7 * (1.0 + abs(nu3))
 
 
 # ------------------------------------------------------------ thrust curve

@@ -213,6 +213,8 @@ S_RL_SNAP_T = _s("rl_snap_t", 1)       # s, time of the next snapshot of the est
 S_RL_SNAP_N = _s("rl_snap_n", 1)       # count of snapshots taken (restore needs 2)
 S_RL_SNAP_A = _s("rl_snap_a", RL_EST_ATT + RL_EST_POS)  # the older snapshot (one to two periods old)
 S_RL_SNAP_B = _s("rl_snap_b", RL_EST_ATT + RL_EST_POS)  # the newer snapshot
+S_XA = _s("xa", 184)                   # exact prioritised allocation (n > 4) scratch, allocation.XA_* offsets
+S_ALLOC_EXACT = _s("alloc_exact", 1)   # count of inner steps allocated by the exact prioritised solver (n > 4)
 S_SIZE = _s.size
 
 # ----------------------------------------------------------------- reference
