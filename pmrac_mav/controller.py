@@ -253,6 +253,7 @@ class Estimates:
     collective_hat: float = 1.0     # mean of diag(Λ̂): thrust effectiveness, mass-ambiguous in hover
     pattern_hat: np.ndarray = None  # diag(Λ̂) / collective: per-rotor pattern (observable from torques)
     allocation_static_steps: int = 0  # inner steps allocated with the static mixer (infeasible demand)
+    allocation_exact_steps: int = 0   # n > 4: inner steps allocated by the exact prioritised solver
     rotor_lost: int = 0             # rotor declared completely lost (1..4), 0: none
     rotor_loss_t_s: float | None = None  # time of the last complete-loss detection (controller clock), None: never
     rotor_loss_events: int = 0      # count of complete-loss detections
@@ -416,6 +417,7 @@ class Controller:
             collective_hat=coll,
             pattern_hat=pattern,
             allocation_static_steps=int(S[L.S_ALLOC_STATIC]),
+            allocation_exact_steps=int(S[L.S_ALLOC_EXACT]),
             rotor_lost=int(S[L.S_RL_ROTOR]),
             rotor_loss_t_s=float(S[L.S_RL_T_DETECT]) if S[L.S_RL_T_DETECT] >= 0.0 else None,
             rotor_loss_events=int(S[L.S_RL_EVENTS]),

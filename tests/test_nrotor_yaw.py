@@ -15,7 +15,7 @@ from pmrac_mav.controller import Controller
 from pmrac_mav.core import layout as L
 from pmrac_mav.core.allocation import allocate, exact_allocate
 from pmrac_mav.core.constants import G
-from pmrac_mav.model.attainable import yaw_certificate, yaw_loss_floor, yaw_range
+from pmrac_mav.model.attainable import vertices, yaw_certificate, yaw_loss_floor, yaw_range
 from pmrac_mav.sim.runner import simulate
 
 R = L.MAX_ROTORS
@@ -23,24 +23,6 @@ R = L.MAX_ROTORS
 
 def _b4(ctrl, n):
     return np.array([ctrl.P[L.P_B4 + R * a:L.P_B4 + R * a + n] for a in range(4)])
-
-
-def _vertices(C, ub, e):
-    """Every basic feasible solution of {0 ≤ x ≤ ub, C[:3] x = e[:3]} (brute force)."""
-    n = C.shape[1]
-    out = []
-    for basic in itertools.combinations(range(n), 3):
-        M = C[:3, list(basic)]
-        if abs(np.linalg.det(M)) < 1e-12:
-            continue
-        rest = [k for k in range(n) if k not in basic]
-        for pat in itertools.product((0.0, ub), repeat=len(rest)):
-            x = np.zeros(n)
-            x[rest] = pat
-            x[list(basic)] = np.linalg.solve(M, e[:3] - C[:3, rest] @ x[rest])
-            if np.all(x >= -1e-9) and np.all(x <= ub + 1e-9):
-                out.append(x)
-    return out
 
 
 @pytest.mark.parametrize("name", ["hexa_x", "octo_x"])
@@ -59,7 +41,7 @@ def test_exact_allocation_matches_brute_force_on_random_demands(name):
         u = np.zeros(R)
         ok = exact_allocate(S, ctrl.P, np.r_[lam, np.zeros(R - n)], *nu, u)
         C = B4 * lam
-        verts = _vertices(C, ub, nu)
+        verts = vertices(C, ub, nu)       # brute-force reference
         assert bool(ok) == bool(verts), trial
         if not ok:
             seen["refused"] += 1
@@ -194,6 +176,8 @@ def test_hexa_rotor_loss_yaw_stays_within_its_measured_band_and_above_the_physic
     physics requires, above the motor-lag floor."""
     r, yaw, peak, t01 = _fly("configs/scenarios/edge/hexa_r1_off_hover.toml", "hexa_x", 1, 8.0)
     assert not r.crashed and peak <= 0.5 and t01 is not None and t01 <= 1.0
+    # after the loss the yaw demand lies outside the attainable interval: the exact solver flies it
+    assert r.metrics["allocation_exact_steps"] > 1000
     floor = math.degrees(yaw_loss_floor(load_vehicle("hexa_x"), 1))
     assert floor < yaw <= 26.0
 

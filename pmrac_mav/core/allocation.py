@@ -318,6 +318,15 @@ def _gram_inverse(X, k):
 
 
 @kernel
+def _ctmu(X, k, nsel):
+    """``(C_selᵀ μ)_k``: variable k of the equality-constrained minimiser (or the multiplier test)."""
+    acc = 0.0
+    for b in range(nsel):
+        acc += X[XA_C + MAX_ROTORS * int(X[XA_ROW + b]) + k] * X[XA_MU + b]
+    return acc
+
+
+@kernel
 def _polish(X, nv, nrows, e0, e1, e2, e3):
     """Least-norm point of the optimal set: ``min ½‖x‖²`` s.t. the first ``nrows`` rows of
     ``C x = e`` and ``0 ≤ x ≤ ub``, variables with ``XA_FIX = 1`` held where they are.
@@ -371,10 +380,7 @@ def _polish(X, nv, nrows, e0, e1, e2, e3):
         for k in range(nv):
             if X[XA_FIX + k] > 0.5:
                 continue
-            z = 0.0
-            for b in range(nsel):
-                z += X[XA_C + MAX_ROTORS * int(X[XA_ROW + b]) + k] * X[XA_MU + b]
-            p = z - X[XA_X + k]
+            p = _ctmu(X, k, nsel) - X[XA_X + k]
             moved = max(moved, abs(p))
             if p < 0.0 and X[XA_X + k] + alpha * p < 0.0:
                 alpha = max(X[XA_X + k], 0.0) / -p
@@ -386,10 +392,7 @@ def _polish(X, nv, nrows, e0, e1, e2, e3):
             for k in range(nv):
                 if X[XA_FIX + k] > 0.5:
                     continue
-                z = 0.0
-                for b in range(nsel):
-                    z += X[XA_C + MAX_ROTORS * int(X[XA_ROW + b]) + k] * X[XA_MU + b]
-                X[XA_X + k] += alpha * (z - X[XA_X + k])
+                X[XA_X + k] += alpha * (_ctmu(X, k, nsel) - X[XA_X + k])
             if block >= 0:
                 X[XA_X + block] = 0.0 if X[XA_X + block] < 0.5 * X[XA_UB + block] else X[XA_UB + block]
                 X[XA_FIX + block] = 1.0
@@ -401,9 +404,7 @@ def _polish(X, nv, nrows, e0, e1, e2, e3):
         for k in range(nv):
             if X[XA_FIX + k] < 0.5 or X[XA_FIX + k] > 1.5:
                 continue
-            g = 0.0
-            for b in range(nsel):
-                g += X[XA_C + MAX_ROTORS * int(X[XA_ROW + b]) + k] * X[XA_MU + b]
+            g = _ctmu(X, k, nsel)
             if X[XA_X + k] <= 0.5 * X[XA_UB + k]:
                 v = g - X[XA_X + k]        # > 0: raising it from 0 lowers the cost
             else:

@@ -57,27 +57,34 @@ def _remaining(vehicle, lost):
     return B[:, keep], keep
 
 
-def yaw_range(vehicle, lost=(), thrust_n: float | None = None, roll_nm: float = 0.0,
-              pitch_nm: float = 0.0) -> YawRange:
-    """Interval of yaw torque (N m) the rotors not in ``lost`` (1-based) give at the thrust
-    ``thrust_n`` (default ``m g``), roll and pitch torque, each rotor in ``[0, T_max]``."""
-    B, _ = _remaining(vehicle, lost)
-    T = vehicle.mass_kg * G if thrust_n is None else float(thrust_n)
-    e = np.array([T, roll_nm, pitch_nm])
-    ub = vehicle.thrust_max_n
-    n = B.shape[1]
-    ys = []
+def vertices(C, ub: float, e) -> list:
+    """Every basic feasible solution of ``{0 ≤ x ≤ ub, C[:3] x = e[:3]}`` (brute force: three
+    variables solve the three equalities, every other one sits on a bound)."""
+    C = np.asarray(C, dtype=float)
+    e = np.asarray(e, dtype=float)[:3]
+    n = C.shape[1]
+    out = []
     for basic in itertools.combinations(range(n), 3):
-        M = B[:3, list(basic)]
+        M = C[:3, list(basic)]
         if abs(np.linalg.det(M)) < 1e-12:
             continue
         rest = [k for k in range(n) if k not in basic]
         for pat in itertools.product((0.0, ub), repeat=len(rest)):
             x = np.zeros(n)
             x[rest] = pat
-            x[list(basic)] = np.linalg.solve(M, e - B[:3, rest] @ x[rest])
+            x[list(basic)] = np.linalg.solve(M, e - C[:3, rest] @ x[rest])
             if np.all(x >= -1e-9) and np.all(x <= ub + 1e-9):
-                ys.append(float(B[3] @ x))
+                out.append(x)
+    return out
+
+
+def yaw_range(vehicle, lost=(), thrust_n: float | None = None, roll_nm: float = 0.0,
+              pitch_nm: float = 0.0) -> YawRange:
+    """Interval of yaw torque (N m) the rotors not in ``lost`` (1-based) give at the thrust
+    ``thrust_n`` (default ``m g``), roll and pitch torque, each rotor in ``[0, T_max]``."""
+    B, _ = _remaining(vehicle, lost)
+    T = vehicle.mass_kg * G if thrust_n is None else float(thrust_n)
+    ys = [float(B[3] @ x) for x in vertices(B, vehicle.thrust_max_n, (T, roll_nm, pitch_nm))]
     if not ys:
         return YawRange(float("nan"), float("nan"), False)
     return YawRange(min(ys), max(ys), True)

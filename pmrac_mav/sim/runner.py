@@ -315,6 +315,8 @@ def simulate(scenario: ScenarioConfig, architecture: str = "baseline",
         metrics["thrust_cmd_std_n"] = None
     est = ctrl.estimates()
     metrics["allocation_fallbacks"] = est.allocation_fallbacks
+    if vehicle.n_rotors > 4:
+        metrics["allocation_exact_steps"] = est.allocation_exact_steps
     metrics["rejected_inputs"] = est.rejected_inputs
     metrics.update(rotor_loss_metrics(log, est, plant.ground_z_m))
     return SimResult(scenario=scenario, architecture=architecture, log=log, metrics=metrics,
