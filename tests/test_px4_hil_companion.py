@@ -173,3 +173,30 @@ def test_attitude_gains_override_writes_a_valid_controller_file(tmp_path):
         bad = tmp_path / "bad.toml"
         bad.write_text("[position]\n")
         gains_config(bad, tmp_path / "c2.toml", SOFT_ATTITUDE_GAINS)
+
+
+def test_sigterm_ends_the_flight_and_every_process_it_started(tmp_path):
+    """`kill PID` of a `fly --autopilot px4` (a CI job cancelled, a service stopped): the same clean end
+    as Ctrl-C — one line, exit 130, PX4 (and the agent) ended by their PIDs, nothing left behind."""
+    px4 = _fake_build(tmp_path, "exec sleep 60\n")
+    env = {k: v for k, v in os.environ.items() if k not in ("PX4_SITL_DIR", "MICROXRCE_AGENT")}
+    env["PX4_SITL_DIR"] = str(px4)
+    p = subprocess.Popen(CLI + ["fly", "hover", "--autopilot", "px4", "--output", "rates-mavlink"], cwd=ROOT,
+                         env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 90.0
+        while not _pids(tmp_path) and time.monotonic() < deadline and p.poll() is None:
+            time.sleep(0.1)
+        if not _pids(tmp_path) and p.poll() is not None and "no free PX4 instance" in p.stderr.read():
+            pytest.skip("PX4 SITL instances of this machine are in use (another flight is running)")
+        assert _pids(tmp_path), "the fake PX4 never started"
+        p.terminate()
+        out, err = p.communicate(timeout=60)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.communicate()
+    assert p.returncode == 130, (p.returncode, err[-2000:])
+    assert "Traceback" not in err and "interrupted" in err.splitlines()[-1], err[-2000:]
+    time.sleep(0.2)
+    assert not any(_alive(pid) for pid in _pids(tmp_path)), _pids(tmp_path)

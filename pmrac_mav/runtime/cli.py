@@ -678,8 +678,24 @@ def _add_profile(sub) -> None:
 
 
 # --------------------------------------------------------------------------- fly
+def _raise_interrupt(signum, frame):
+    raise KeyboardInterrupt
+
+
 def cmd_fly(args) -> int:
-    """SITL and companion as two processes over loopback UDP; fly the scenario; summary."""
+    """SITL and companion as two processes over loopback UDP; fly the scenario; summary.
+
+    SIGTERM ends the flight as Ctrl-C does: every process started is ended by its PID on the way
+    out (``pmrac-mav: interrupted``, exit 130), none is left behind.
+    """
+    previous = signal.signal(signal.SIGTERM, _raise_interrupt)
+    try:
+        return _cmd_fly(args)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _cmd_fly(args) -> int:
     from .fly import FlyError, fly, format_summary
 
     check_number("--duration", args.duration, 0.0, 1e6, lo_open=True)
