@@ -96,18 +96,14 @@ def agent_binary(path: str | os.PathLike | None = None) -> Path:
 
 
 def instance_free(n: int) -> bool:
-    """No PX4 SITL instance ``n`` runs here (its lock file is not held; its MAVLink ports are free)."""
-    import fcntl
+    """No PX4 SITL instance ``n`` runs here (:func:`sitl.px4_hil.px4.px4_running`: its lock is not
+    held; and its MAVLink ports are free)."""
     import socket
 
-    lock = Path(f"/tmp/px4_lock-{n}")
-    if lock.exists():
-        try:
-            with open(lock, "a") as fh:
-                fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
-                fcntl.flock(fh, fcntl.LOCK_UN)
-        except OSError:
-            return False
+    from .px4_hil.px4 import px4_running
+
+    if px4_running(n):
+        return False
     for port in (14540 + n, 14580 + n, 18570 + n):
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sk:
             try:

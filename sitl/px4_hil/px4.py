@@ -66,16 +66,40 @@ def port_free(port: int, kind: int = socket.SOCK_DGRAM) -> bool:
         s.close()
 
 
+def px4_running(instance: int) -> bool:
+    """True while a PX4 SITL of this instance runs: PX4 holds a POSIX record lock on
+    ``/tmp/px4_lock-N`` for its lifetime (``platforms/posix/src/px4/common/main.cpp``, the test PX4 itself
+    makes); a ``/tmp/px4-sock-N`` left by a killed PX4 is stale and PX4 unlinks it at start."""
+    import fcntl
+
+    path = f"/tmp/px4_lock-{instance}"
+    try:
+        fd = os.open(path, os.O_RDWR)
+    except FileNotFoundError:
+        return False
+    except OSError:
+        return True                     # cannot tell: treat as taken
+    try:
+        fcntl.lockf(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        return True
+    else:
+        fcntl.lockf(fd, fcntl.LOCK_UN)
+        return False
+    finally:
+        os.close(fd)
+
+
 def free_instance(first: int = 5, last: int = 9) -> int:
-    """A PX4 instance number whose ports and shell socket are all unused."""
+    """A PX4 instance number with no PX4 running (:func:`px4_running`) and all its ports unused."""
     for n in range(first, last + 1):
-        if Path(f"/tmp/px4-sock-{n}").exists():
+        if px4_running(n):
             continue
         if (port_free(SIM_PORT_BASE + n, socket.SOCK_STREAM) and port_free(OFFBOARD_REMOTE_BASE + n)
                 and port_free(OFFBOARD_LOCAL_BASE + n) and port_free(GCS_LOCAL_BASE + n)):
             return n
-    raise HilError(f"no free PX4 instance in {first}..{last} (ports 4560+N, 14540+N, 14580+N, 18570+N "
-                   f"or /tmp/px4-sock-N in use)")
+    raise HilError(f"no free PX4 instance in {first}..{last} (a PX4 of that instance runs, or ports 4560+N, "
+                   f"14540+N, 14580+N, 18570+N in use)")
 
 
 class Px4Process:
