@@ -565,3 +565,29 @@ def test_sigterm_ends_cleanly_with_the_truth_log(tmp_path):
     assert "lockstep" in err and "Traceback" not in err
     rows = log.read_text().splitlines()
     assert rows[0].startswith("t_s,px4_time_us,armed") and len(rows) > 10
+
+
+def test_px4_running_reads_px4s_own_lock(tmp_path):
+    """An instance is taken while a process holds the POSIX record lock on /tmp/px4_lock-N (what a
+    running PX4 holds); a lock file or shell socket left by a killed PX4 does not block it."""
+    import subprocess
+    import sys
+
+    from sitl.px4_hil.px4 import px4_running
+
+    n = 97                                   # outside every range this project starts PX4 in
+    lock = Path(f"/tmp/px4_lock-{n}")
+    holder = subprocess.Popen([sys.executable, "-c", (
+        "import fcntl, os, sys, time\n"
+        f"fd = os.open('{lock}', os.O_RDWR | os.O_CREAT, 0o666)\n"
+        "fcntl.lockf(fd, fcntl.LOCK_EX)\nprint('held', flush=True)\ntime.sleep(60)\n")],
+        stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        assert px4_running(n)
+    finally:
+        holder.kill()
+        holder.wait()
+    assert lock.exists() and not px4_running(n)      # the file stays behind, the lock went with the process
+    lock.unlink()
+    assert not px4_running(n)
