@@ -53,6 +53,10 @@ CANCEL_BANDWIDTH_RAD_S = 0.0
 LAMBDA_HORIZONTAL_WEIGHT = 0.0
 #: Leakage (1/s) of the vertical disturbance estimate θ̂_d,pos,D towards 0.
 VERTICAL_DISTURBANCE_LEAK_1_S = 0.5
+#: Quad: rate (1/s) at which the yaw pattern of the attitude λ̂ (the spin-signed pattern only the
+#: weak yaw moment shows) moves to its sparsest value (core.adaptive.yaw_pattern_pull;
+#: docs/ADAPTIVE_EDGES.md). 2 1/s: back within 0.05 within 2 s after a rotor returns.
+YAW_PATTERN_SPARSE_1_S = 1.0
 
 
 def _state_copy(i: int, n: int, doc: str) -> property:
@@ -73,7 +77,7 @@ def _state_limit(limit, gain) -> np.ndarray:
 
 def _design_constants() -> tuple:
     return (ALLOC_LAMBDA_FLOOR, CANCEL_BANDWIDTH_RAD_S, LAMBDA_HORIZONTAL_WEIGHT, VERTICAL_DISTURBANCE_LEAK_1_S,
-            RELEASE_AFTER_S, SPARSITY_EPS, SPARSITY_LEAK_1_S, rl.DEFAULTS)
+            RELEASE_AFTER_S, SPARSITY_EPS, SPARSITY_LEAK_1_S, YAW_PATTERN_SPARSE_1_S, rl.DEFAULTS)
 
 
 @functools.lru_cache(maxsize=32)
@@ -208,6 +212,7 @@ def _build_parameters(vehicle: VehicleConfig, config: ControllerConfig, architec
     put(L.P_RELEASE_S, getattr(ad, "release_after_s", RELEASE_AFTER_S) if n > 4 else 0.0)
     put(L.P_SPARSE_EPS, getattr(ad, "sparsity_eps", SPARSITY_EPS) if n > 4 else 0.0)
     put(L.P_SPARSE_LEAK, getattr(ad, "sparsity_leak_1_s", SPARSITY_LEAK_1_S) if n > 4 else 0.0)
+    put(L.P_YAW_SPARSE, getattr(ad, "yaw_pattern_sparse_1_s", YAW_PATTERN_SPARSE_1_S) if n == 4 else 0.0)
     put(L.P_ARCH, ARCHITECTURES.index(architecture))
     put(L.P_PARAM, PARAMETRISATIONS.index(ad.parametrisation))
     rl.put_parameters(P, vehicle, getattr(config, "rotor_loss", rl.DEFAULTS))

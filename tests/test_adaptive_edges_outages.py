@@ -74,3 +74,47 @@ def test_short_motor_off_is_bridged_by_the_failure_mode_for_every_controller(swe
     for c in ("unified", "hierarchical"):
         assert abs(row[c]["peak_m"] / base - 1.0) < 0.05
         assert row[c]["lambda_recovery_s"] is not None and row[c]["lambda_recovery_s"] < 0.5
+
+
+def _quad_P():
+    from pmrac_mav.config.controller import load_controller_config
+    from pmrac_mav.config.vehicle import load_vehicle
+    from pmrac_mav.controller import build_parameters
+
+    return build_parameters(load_vehicle("quad_2kg"), load_controller_config("default"), "unified")
+
+
+@pytest.mark.parametrize("lam, expect", [
+    ([0.5, 1.0, 1.0, 1.0], [0.5, 1.0, 1.0, 1.0]),        # one rotor: already the sparsest, kept
+    ([0.8, 0.8, 0.8, 0.8], [0.8, 0.8, 0.8, 0.8]),        # uniform loss / payload: no yaw part, kept
+    ([1.05, 1.05, 0.95, 0.95], [1.0, 1.0, 1.0, 1.0]),    # a spin-signed pattern after a transient: removed
+    ([0.55, 1.05, 0.95, 0.95], [0.5, 1.0, 1.0, 1.0]),    # one rotor plus that pattern: the rotor's part stays
+])
+def test_yaw_pattern_pull_goes_to_the_sparse_explanation(lam, expect):
+    from pmrac_mav.core.adaptive import yaw_pattern_pull
+
+    P = _quad_P()
+    x = np.array(lam + [1.0] * 4)
+    for _ in range(2000):  # 2 s at 1 kHz, 2 1/s: e^-4 of the way left
+        yaw_pattern_pull(x, P, 1e-3)
+    np.testing.assert_allclose(x[:4], expect, atol=0.02)
+    # it moves along the yaw pattern d ∝ [1, 1, -1, -1] only (quad_2kg: rotors 1, 2 spin one way)
+    step = x[:4] - np.array(lam)
+    assert step @ np.array([1.0, -1.0, 0.0, 0.0]) == pytest.approx(0.0, abs=1e-12)
+    assert step @ np.array([0.0, 0.0, 1.0, -1.0]) == pytest.approx(0.0, abs=1e-12)
+    assert np.sum(step) == pytest.approx(0.0, abs=1e-12)
+
+
+def test_lambda_returns_within_2_s_on_the_2kg_quad(sweep, tmp_path, monkeypatch):
+    """2 kg quad, rotor 1 to 5 % for 0.1 s, hierarchical: with the yaw-pattern pull λ̂ is within
+    0.05 of the truth 0.78 s after the rotor is back; without it the spin-signed pattern
+    [0.93, 0.93, 1.11, 1.10] needs 3.56 s (its only evidence is the weak yaw moment)."""
+    from pmrac_mav import controller
+
+    row = sweep.fly_case("quad_2kg", 1, 0.1, 0.05, 7, tmp_path)
+    assert not row["hierarchical"]["crashed"]
+    assert row["hierarchical"]["lambda_recovery_s"] < 2.0
+    assert row["hierarchical"]["peak_m"] < row["baseline"]["peak_m"]
+    monkeypatch.setattr(controller, "YAW_PATTERN_SPARSE_1_S", 0.0)
+    without = sweep.fly_case("quad_2kg", 1, 0.1, 0.05, 7, tmp_path)
+    assert without["hierarchical"]["lambda_recovery_s"] > 2.0

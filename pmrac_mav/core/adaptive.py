@@ -17,7 +17,9 @@ effectiveness estimate is saturated to ``[λ_min, λ_max]`` in rotor space.
 Beyond the thesis (docs/ADAPTIVE_EDGES.md): the thrust-channel λ̂ law learns
 from the vertical predictor error only (``P_LAM_HORIZ``), and θ̂_d,pos,D
 leaks to zero (``P_D_LEAK_D``), so that the collective (mass-ambiguous)
-effectiveness, the per-rotor pattern and the disturbance stay apart; an optional
+effectiveness, the per-rotor pattern and the disturbance stay apart; on a quad
+the attitude λ̂'s yaw pattern, which only the weak yaw moment shows, moves to
+its sparsest value (``P_YAW_SPARSE``, :func:`yaw_pattern_pull`); an optional
 quiet horizontal disturbance estimator runs beside the thesis' one and is what
 ``f_c`` uses while the fast predictor's error is sensor noise (docs/GAINS.md,
 off by default); the
@@ -33,7 +35,7 @@ from ..jit import kernel
 from .constants import G
 from .mathk import cross3, mat3T_vec, mat3_vec, mat34_vec, mat3n_col_dot, mat3n_vec, mat4T_vec, mat4_vec
 from .layout import (
-    MAX_ROTORS, P_NROT, P_SPARSE_EPS, P_SPARSE_LEAK, S_SCR,
+    MAX_ROTORS, P_NROT, P_SPARSE_EPS, P_SPARSE_LEAK, P_YAW_SPARSE, S_SCR,
     P_AP_MAX_ATT, P_AP_MAX_POS, P_BL, P_BLINV, P_D_MAX_ATT, P_D_MAX_POS, P_DFV, P_DM, P_DTW,
     P_D_LEAK_D, P_DZ_ATT, P_DZ_POS, P_FAST_E, P_FAST_HOLD, P_FAST_OFF_TAU, P_G_D_POS_Q, P_KPRED_POS_Q, P_EMOD, P_F2D, P_G_AP_ATT, P_G_AP_POS, P_G_D_ATT, P_G_D_POS,
     P_G_L_ATT, P_G_L_POS, P_J, P_JINV, P_LAM_HORIZ, P_KPRED_ATT, P_KPRED_POS, P_LMAX, P_LMIN, P_MASS,
@@ -281,6 +283,7 @@ def attitude_predictor(S, P, param, wx, wy, wz, s_avg, dt, adapt):
         lam_new = mat4_vec(P, P_BLINV, S[S_LMM_SYM:S_LMM_SYM + 4])
         for i in range(4):
             lam[i] = lam_new[i]
+        yaw_pattern_pull(lam, P, dt)
         clip_lambda(lam, P)
         set_lmm_sym(S, P, lam)
         return
@@ -289,7 +292,64 @@ def attitude_predictor(S, P, param, wx, wy, wz, s_avg, dt, adapt):
     else:
         for i in range(nr):
             lam[i] += dt * gl * g[i]
+        if nr == 4:
+            yaw_pattern_pull(lam, P, dt)
     clip_lambda(lam, P)
+
+
+@kernel
+def yaw_pattern_pull(lam, P, dt):
+    """Quad: pull the yaw pattern of ``λ̂`` towards its sparsest value (``P_YAW_SPARSE`` 1/s; 0: off).
+
+    With ``d = W_M[2, :] / |W_M[2, :]|`` (the rotors' spin signs / 2) a change
+    of ``λ`` along ``d`` moves neither the thrust nor the roll/pitch torque in
+    hover, only the weak yaw moment: its share of the law's gradient is
+    1/150 (0.5 kg quad) to 1/1000 (2 kg quad), so after a brown-out a ±0.05 –
+    0.1 spin-signed error of ``λ̂`` took 3 – 4 s to decay (docs/ADAPTIVE_EDGES.md).
+    Split ``δ = λ̂ - 1 = x + α d`` (``α = dᵀδ``); every ``α`` explains the
+    well-observed part ``x`` equally, and the rotors' faults are sparse (one
+    rotor, rarely two), so the prior picks ``α* = argmin ‖x + α d‖₁`` — the
+    median of ``-x_i / d_i`` (equal weights ``|d_i|`` on a quad-X), as
+    re-weighted ℓ1 / FOCUSS do for the n > 4 law (:func:`sparse_update`).
+    One rotor at 0.5: ``α*`` is its true yaw part; a uniform loss or a
+    payload: 0; after the rotor is back: 0.  ``α`` moves to ``α*`` at
+    ``P_YAW_SPARSE``.
+    """
+    k = P[P_YAW_SPARSE]
+    if k <= 0.0:
+        return
+    n2 = 0.0
+    for i in range(4):
+        n2 += P[P_WM + 2 * MAX_ROTORS + i] * P[P_WM + 2 * MAX_ROTORS + i]
+    if n2 <= 0.0:
+        return
+    inv = 1.0 / math.sqrt(n2)
+    a = 0.0
+    for i in range(4):
+        a += P[P_WM + 2 * MAX_ROTORS + i] * inv * (lam[i] - 1.0)
+    r0 = r1 = r2 = r3 = 0.0
+    for i in range(4):
+        di = P[P_WM + 2 * MAX_ROTORS + i] * inv
+        if abs(di) < 1e-12:
+            return
+        v = -((lam[i] - 1.0) - a * di) / di
+        if i == 0:
+            r0 = v
+        elif i == 1:
+            r1 = v
+        elif i == 2:
+            r2 = v
+        else:
+            r3 = v
+    # median of four: the mean of the middle two
+    lo1 = min(r0, r1)
+    hi1 = max(r0, r1)
+    lo2 = min(r2, r3)
+    hi2 = max(r2, r3)
+    target = 0.5 * (max(lo1, lo2) + min(hi1, hi2))
+    step = min(1.0, dt * k) * (target - a)
+    for i in range(4):
+        lam[i] += step * P[P_WM + 2 * MAX_ROTORS + i] * inv
 
 
 @kernel

@@ -98,6 +98,7 @@ P_D_LEAK_D = _p("d_leak_d", 1)         # 1/s, leakage of θ̂_d,pos,D towards 0
 P_RELEASE_S = _p("release_s", 1)       # s, λ̂ below the allocation floor this long releases the rotor (0 = never)
 P_SPARSE_EPS = _p("sparse_eps", 1)     # ε of the deviation-weighted λ̂ gains (n > 4; 0 = plain gradient)
 P_SPARSE_LEAK = _p("sparse_leak", 1)   # 1/s, re-weighted leakage of λ̂ towards 1 (n > 4)
+P_YAW_SPARSE = _p("yaw_sparse", 1)     # 1/s, pull of the quad's yaw pattern of λ̂ towards its sparsest value (0 = off)
 P_KPRED_POS_Q = _p("kpred_pos_q", 1)   # 1/s, K_pred of the quiet horizontal disturbance estimator
 P_G_D_POS_Q = _p("g_d_pos_q", 1)       # its Γ_d (N, E)
 P_FAST_E = _p("fast_e", 1)             # m/s, |e_pos,NE| above which f_c takes the fast estimate (0: always)
