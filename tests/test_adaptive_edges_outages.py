@@ -107,7 +107,7 @@ def test_yaw_pattern_pull_goes_to_the_sparse_explanation(lam, expect):
 
 def test_lambda_returns_within_2_s_on_the_2kg_quad(sweep, tmp_path, monkeypatch):
     """2 kg quad, rotor 1 to 5 % for 0.1 s, hierarchical: with the yaw-pattern pull λ̂ is within
-    0.05 of the truth 0.78 s after the rotor is back; without it the spin-signed pattern
+    0.05 of the truth 1.03 s after the rotor is back; without it the spin-signed pattern
     [0.93, 0.93, 1.11, 1.10] needs 3.56 s (its only evidence is the weak yaw moment)."""
     from pmrac_mav import controller
 
