@@ -335,3 +335,34 @@ def test_face_rejects_bad_input_and_answers_every_command():
 
     with DdsSitlThread(v):
         asyncio.run(go())
+
+
+def test_a_writer_that_goes_away_is_not_a_sample():
+    """A disposed / unregistered instance (the peer's writer deleted, its process ending) arrives at
+    a reader as a sample without data fields: it is counted and dropped, never handed to a callback
+    that reads fields (the SITL's DDS face died on one with an AttributeError)."""
+    from cyclonedds.pub import DataWriter
+
+    from pmrac_mav.link.dds.participant import Participant
+
+    dom = next_domain()
+    rx, tx = Participant(dom), Participant(dom)
+    got = []
+    try:
+        rx.reader("fmu/in/offboard_control_mode", "OffboardControlMode", got.append)
+        w = DataWriter(tx.dp, tx.topic("fmu/in/offboard_control_mode", "OffboardControlMode"), qos=tx.qos)
+        end = time.monotonic() + 10.0
+        while not tx.matched(w) and time.monotonic() < end:
+            time.sleep(0.02)
+        sample = tx.msgs.OffboardControlMode(timestamp=1, direct_actuator=True)
+        w.write(sample)
+        w.dispose(sample)
+        w.unregister_instance(sample)
+        end = time.monotonic() + 10.0
+        while (not got or rx.invalid_samples == 0) and time.monotonic() < end:
+            time.sleep(0.02)
+        assert [s.direct_actuator for s in got] == [True]
+        assert rx.invalid_samples >= 1
+    finally:
+        tx.close()
+        rx.close()

@@ -129,6 +129,7 @@ class Participant:
         self._entities = []
         self._lock = threading.Lock()
         self.closed = False
+        self.invalid_samples = 0   # dispose / unregister notifications taken and dropped (no data)
 
     def topic(self, base: str, msg_name: str):
         from cyclonedds.topic import Topic
@@ -147,11 +148,16 @@ class Participant:
 
     def reader(self, base: str, msg_name: str, callback: Callable) -> object:
         from cyclonedds.core import Listener
+        from cyclonedds.internal import InvalidSample
         from cyclonedds.sub import DataReader
 
         def on_data_available(reader):
             try:
                 for s in reader.take(N=64):
+                    # a dispose / unregister notification (a writer went away): no data fields
+                    if isinstance(s, InvalidSample):
+                        self.invalid_samples += 1
+                        continue
                     callback(s)
             except Exception:  # noqa: BLE001 - a listener thread must never die; callback counts its own errors
                 if not self.closed:
