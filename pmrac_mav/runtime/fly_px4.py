@@ -78,12 +78,14 @@ FAULT_SETTLE_S = 5.0
 SOFT_ATTITUDE_GAINS = {"k_att": "[4.0, 4.0, 2.0]", "kw": "[0.15, 0.15, 0.15]", "kiw": "[0.10, 0.10, 0.08]"}
 """Softened attitude gains an earlier version flew over DDS (for comparisons: ``attitude_gains=``): with
 them the attitude cascade limit-cycles at ~0.7 Hz in the 17-degree wind hover, in-process as on PX4."""
-PX4_LOOP_DELAY_S = {"actuators-dds": 0.010, "rates-mavlink": 0.0}
+PX4_LOOP_DELAY_S = {"actuators-dds": 0.0075, "rates-mavlink": 0.0}
 """Loop delay (``--loop-delay``) the companion's predictors use through real PX4 on the plant, per output.
-``actuators-dds``: measured (README "Loop delay"): thesis_rotor3_wind, hierarchical, EKF2 on vision,
-max |λ̂₃ − 0.8| from 5 s after the fault 0.025–0.033 at 0, 0.018–0.024 at 10 ms (4 flights),
-0.019–0.020 at 15 ms, 0.025 at 20 ms, 0.035 at 25 ms.  ``rates-mavlink``: PX4 closes the rate loop
-and the companion runs no attitude predictor; not measured, 0."""
+``actuators-dds``: calibrated (README "Loop delay"): thesis_rotor3_wind, hierarchical, EKF2 on vision;
+max |λ̂₃ − 0.8| from 5 s after the fault / post-event peak: at 0 0.025–0.033 / 0.095–0.099 m
+(3 flights), 5 ms 0.022–0.034 / 0.100–0.101 m (6), 7.5 ms 0.020–0.023 / 0.100–0.102 m (4),
+10 ms 0.018–0.024 / 0.100–0.114 m (7), 15 ms 0.019–0.020 (2), 20 ms 0.025, 25 ms 0.035; baseline
+peak 0.320–0.321 m.  ``rates-mavlink``: PX4 closes the rate loop and the companion runs no attitude
+predictor; not measured, 0."""
 DDS_INNER_HZ = 100.0
 RATES_INNER_HZ = 200.0
 
