@@ -12,11 +12,13 @@ import numpy as np
 import pytest
 
 from pmrac_mav.config.controller import AdaptiveConfig, ControllerConfig
-from pmrac_mav.config.scenario import ControllerRatesConfig, load_scenario
+from pmrac_mav.config.scenario import load_scenario
 from pmrac_mav.controller import Controller
 from pmrac_mav.core import layout as L
 from pmrac_mav.core.step import applied_thrust
 from pmrac_mav.sim.runner import result_json, simulate
+
+from conftest import ROOT
 
 
 def _reference_mean(cmds, t_sent, s_init, tau, delay, t0, t1):
@@ -73,11 +75,9 @@ def test_zero_delay_keeps_the_undelayed_model(vehicle):
 
 
 def _delayed_thesis(delay_s):
-    sc = load_scenario("thesis_rotor3_wind")
-    ch = {name: dataclasses.replace(getattr(sc.sensors, name), rate_hz=100.0, delay_s=0.01)
-          for name in ("position", "velocity", "attitude", "rates")}
-    sc = dataclasses.replace(sc, duration_s=40.0, sensors=dataclasses.replace(sc.sensors, **ch),
-                             controller_rates=ControllerRatesConfig(inner_hz=100.0, outer_hz=100.0))
+    """configs/scenarios/delay/thesis_rotor3_wind_100hz_10ms.toml (100 Hz loops, every sensor 10 ms late), 40 s."""
+    sc = dataclasses.replace(load_scenario(ROOT / "configs/scenarios/delay/thesis_rotor3_wind_100hz_10ms.toml"),
+                             duration_s=40.0)
     cfg = ControllerConfig(adaptive=AdaptiveConfig(loop_delay_s=delay_s))
     return result_json(simulate(sc, "hierarchical", cfg))
 
