@@ -240,10 +240,9 @@ def fly_px4_companion(scenario_path, *, output: str, controller: str = "hierarch
     agent_proc = comp = None
     summary: dict = {}
     cst: dict = {}
-    from .gc_pauses import GcPauses, freeze_heap
+    from .gc_pauses import GcPauses
 
-    freeze_heap()                                   # the plant thread runs in this process
-    plant_gc = GcPauses().install()
+    plant_gc = GcPauses().install()                 # the plant thread runs in this process
     try:
         thread.start()
         if agent is not None:
@@ -467,6 +466,9 @@ def fly_px4_command(args) -> int:
             raise ValueError("--gcs: connect a ground station to PX4's own port (udp 14550 / 18570+N) instead")
         quiet = bool(getattr(args, "quiet", False) or getattr(args, "json", False))
         say = (lambda text: None) if quiet else (lambda text: print(f"fly: {text}", file=sys.stderr, flush=True))
+        from .gc_pauses import freeze_heap
+
+        freeze_heap()           # this process hosts the plant's real-time thread (a process-wide choice)
         res = fly_px4_companion(args.scenario, output=args.output, controller=args.controller,
                                 duration_s=args.duration, seed=args.seed, log_dir=args.log_dir,
                                 perfect_sensors=bool(getattr(args, "perfect_sensors", False)),
